@@ -1,0 +1,1 @@
+"""byenc_ros: BYE (Build Your Encoder) object association for ROS 2."""

@@ -1,0 +1,241 @@
+"""Object association (paper Sec. III-E): running kNN vote tallies, vote-share probabilities,
+majority ids, and a Hungarian assignment on A = A_BYE + w * A_other.
+
+Rows (new ids) and columns (reference ids) are always sorted by id, so the same votes and scores
+give the same assignment offline and live.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+ASSOCIATIONS_SCHEMA = "byenc_ros/associations/1"
+
+
+def _unique_ids(ids: Sequence[int] | np.ndarray, what: str) -> np.ndarray:
+    array = np.asarray(ids)
+    if array.ndim != 1 or (array.size and not np.issubdtype(array.dtype, np.integer)):
+        raise ValueError(f"{what} must be a 1-D sequence of integers, got {ids!r}")
+    array = array.astype(np.int64)
+    if len(np.unique(array)) != len(array):
+        raise ValueError(f"{what} contain duplicates: {array.tolist()}")
+    if (array < 1).any():
+        raise ValueError(f"{what} must be >= 1 (0 means no instance), got {array.tolist()}")
+    return array
+
+
+@dataclass(frozen=True)
+class ScoreMatrix:
+    """Scores (n_new, n_ref) between new instances (rows) and reference instances (columns).
+
+    Unpacks as (new_ids, reference_ids, scores)."""
+
+    new_ids: np.ndarray
+    reference_ids: np.ndarray
+    scores: np.ndarray
+
+    def __post_init__(self) -> None:
+        new_ids = _unique_ids(self.new_ids, "new ids")
+        reference_ids = _unique_ids(self.reference_ids, "reference ids")
+        scores = np.array(self.scores, dtype=np.float64, copy=True).reshape(len(new_ids), len(reference_ids))
+        if not np.isfinite(scores).all():
+            raise ValueError("score matrix contains NaN or inf")
+        object.__setattr__(self, "new_ids", new_ids)
+        object.__setattr__(self, "reference_ids", reference_ids)
+        object.__setattr__(self, "scores", scores)
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return iter((self.new_ids, self.reference_ids, self.scores))
+
+    def aligned(self, new_ids: np.ndarray, reference_ids: np.ndarray) -> np.ndarray:
+        """Scores re-indexed to the given ids; pairs this matrix does not cover score 0."""
+        out = np.zeros((len(new_ids), len(reference_ids)), dtype=np.float64)
+        rows = {int(i): r for r, i in enumerate(self.new_ids)}
+        cols = {int(i): c for c, i in enumerate(self.reference_ids)}
+        dst_rows = [r for r, i in enumerate(new_ids) if int(i) in rows]
+        dst_cols = [c for c, i in enumerate(reference_ids) if int(i) in cols]
+        src_rows = [rows[int(new_ids[r])] for r in dst_rows]
+        src_cols = [cols[int(reference_ids[c])] for c in dst_cols]
+        out[np.ix_(dst_rows, dst_cols)] = self.scores[np.ix_(src_rows, src_cols)]
+        return out
+
+
+@dataclass(frozen=True)
+class Assignment:
+    """Result of AssociationState.assign: the combined matrix A and the Hungarian matches."""
+
+    new_ids: tuple[int, ...]
+    reference_ids: tuple[int, ...]
+    scores: np.ndarray
+    matches: dict[int, int]
+    unmatched_new_ids: tuple[int, ...]
+    unmatched_reference_ids: tuple[int, ...]
+
+    def reference_of(self, new_id: int) -> int | None:
+        return self.matches.get(int(new_id))
+
+    def score_of(self, new_id: int) -> float:
+        """Combined score A of new_id's match; 0.0 when it is unmatched."""
+        reference_id = self.matches.get(int(new_id))
+        if reference_id is None:
+            return 0.0
+        return float(self.scores[self.new_ids.index(int(new_id)), self.reference_ids.index(reference_id)])
+
+
+class AssociationState:
+    """Running per-new-instance tallies of the reference ids among its observations' k neighbours."""
+
+    def __init__(self, reference_ids: Sequence[int] | np.ndarray) -> None:
+        unique = np.unique(np.asarray(reference_ids, dtype=np.int64))
+        self._reference_ids = _unique_ids(unique, "reference ids")
+        if len(self._reference_ids) == 0:
+            raise ValueError("at least one reference id is needed")
+        self._counts: dict[int, np.ndarray] = {}
+        self._observations: dict[int, int] = {}
+
+    @property
+    def reference_ids(self) -> tuple[int, ...]:
+        return tuple(self._reference_ids.tolist())
+
+    @property
+    def new_ids(self) -> tuple[int, ...]:
+        """Sorted ids of the new instances that have had at least one observation."""
+        return tuple(sorted(self._counts))
+
+    def add_votes(self, new_id: int, neighbour_reference_ids: Sequence[int] | np.ndarray) -> None:
+        """Count one observation of new_id whose k nearest bank entries have these reference ids."""
+        new_id = int(new_id)
+        if new_id < 1:
+            raise ValueError(f"new id must be >= 1 (0 means no instance), got {new_id}")
+        neighbours = np.asarray(neighbour_reference_ids, dtype=np.int64).ravel()
+        columns = np.searchsorted(self._reference_ids, neighbours)
+        known = (columns < len(self._reference_ids)) & (
+            self._reference_ids[np.minimum(columns, len(self._reference_ids) - 1)] == neighbours
+        )
+        if not known.all():
+            raise ValueError(f"unknown reference ids in votes for new id {new_id}: {neighbours[~known].tolist()}")
+        counts = self._counts.setdefault(new_id, np.zeros(len(self._reference_ids), dtype=np.int64))
+        counts += np.bincount(columns, minlength=len(self._reference_ids))
+        self._observations[new_id] = self._observations.get(new_id, 0) + 1
+
+    def observations(self, new_id: int) -> int:
+        """Number of observations of new_id counted so far (0 if never seen)."""
+        return self._observations.get(int(new_id), 0)
+
+    def tally(self, new_id: int) -> dict[int, int]:
+        """{reference id: votes} with the non-zero counts of new_id, by reference id ({} if never seen)."""
+        counts = self._counts.get(int(new_id))
+        if counts is None:
+            return {}
+        return {int(self._reference_ids[c]): int(counts[c]) for c in np.flatnonzero(counts)}
+
+    def majority(self, new_id: int) -> int | None:
+        """Reference id with the most votes (ties: the lowest id); None without votes."""
+        counts = self._counts.get(int(new_id))
+        if counts is None or counts.sum() == 0:
+            return None
+        return int(self._reference_ids[int(np.argmax(counts))])
+
+    def probabilities(self) -> ScoreMatrix:
+        """A_BYE: P(new j -> reference i) = vote share; rows without votes are 0. Unpacks as
+        (new_ids, reference_ids, P)."""
+        new_ids = np.array(self.new_ids, dtype=np.int64)
+        counts = np.array([self._counts[i] for i in new_ids.tolist()], dtype=np.float64)
+        counts = counts.reshape(len(new_ids), len(self._reference_ids))
+        totals = counts.sum(axis=1, keepdims=True)
+        shares = np.divide(counts, totals, out=np.zeros_like(counts), where=totals > 0)
+        return ScoreMatrix(new_ids, self._reference_ids.copy(), shares)
+
+    def assign(
+        self,
+        other: ScoreMatrix | None = None,
+        weight: float = 1.0,
+        min_score: float | None = None,
+    ) -> Assignment:
+        """Hungarian assignment maximising the sum of A = A_BYE + weight * other.
+
+        Rows are the new ids with votes plus those of `other` (so other alone gives its own baseline);
+        the matrix may be rectangular: the surplus side stays unmatched. With min_score, a new instance
+        stays unmatched rather than take a pair scoring below it (chosen optimally, not by dropping
+        pairs afterwards); None (default) matches as many pairs as possible, as in the paper."""
+        if not np.isfinite(weight) or weight < 0:
+            raise ValueError(f"weight must be finite and >= 0, got {weight}")
+        if min_score is not None and not np.isfinite(min_score):
+            raise ValueError(f"min_score must be finite, got {min_score}")
+        bye = self.probabilities()
+        if other is not None:
+            foreign = np.setdiff1d(other.reference_ids, self._reference_ids)
+            if foreign.size:
+                raise ValueError(f"score matrix has reference ids unknown to the association: {foreign.tolist()}")
+            new_ids = np.union1d(bye.new_ids, other.new_ids).astype(np.int64)
+        else:
+            new_ids = bye.new_ids
+        combined = bye.aligned(new_ids, self._reference_ids)
+        if other is not None:
+            combined += weight * other.aligned(new_ids, self._reference_ids)
+        n_new, n_ref = combined.shape
+        if min_score is None:
+            rows, cols = linear_sum_assignment(combined, maximize=True)
+        else:
+            # One "stay unmatched" column per row, worth just under min_score (a tie goes to the real pair).
+            stay = np.full((n_new, n_new), np.nextafter(min_score, -np.inf))
+            rows, cols = linear_sum_assignment(np.hstack([combined, stay]), maximize=True)
+            real = cols < n_ref
+            rows, cols = rows[real], cols[real]
+        matches = {int(new_ids[r]): int(self._reference_ids[c]) for r, c in zip(rows, cols, strict=True)}
+        matched_refs = set(matches.values())
+        return Assignment(
+            new_ids=tuple(new_ids.tolist()),
+            reference_ids=self.reference_ids,
+            scores=combined,
+            matches=matches,
+            unmatched_new_ids=tuple(i for i in new_ids.tolist() if i not in matches),
+            unmatched_reference_ids=tuple(i for i in self.reference_ids if i not in matched_refs),
+        )
+
+    def to_payload(
+        self,
+        stamp_sec: int,
+        stamp_nanosec: int,
+        *,
+        final: bool,
+        method: str,
+        assignment: Assignment | None = None,
+    ) -> dict:
+        """The associations payload (msg_schemas/associations.schema.json) for an assignment of this
+        state (default: self.assign()). Extra per-object field: "probabilities" (non-zero vote shares)."""
+        if not (isinstance(stamp_sec, int | np.integer) and isinstance(stamp_nanosec, int | np.integer)):
+            raise ValueError(f"stamp must be integers, got {stamp_sec!r}, {stamp_nanosec!r}")
+        if stamp_sec < 0 or not 0 <= stamp_nanosec < 1_000_000_000:
+            raise ValueError(f"invalid stamp {stamp_sec}.{stamp_nanosec:09d}")
+        if assignment is None:
+            assignment = self.assign()
+        if assignment.reference_ids != self.reference_ids:
+            raise ValueError("assignment was computed for other reference ids")
+        objects = []
+        for new_id in assignment.new_ids:
+            votes = self.tally(new_id)
+            total = sum(votes.values())
+            objects.append(
+                {
+                    "new_id": int(new_id),
+                    "reference_id": assignment.reference_of(new_id),
+                    "score": assignment.score_of(new_id),
+                    "majority_id": self.majority(new_id),
+                    "votes": {str(ref): count for ref, count in votes.items()},
+                    "observations": self.observations(new_id),
+                    "probabilities": {str(ref): count / total for ref, count in votes.items()},
+                }
+            )
+        return {
+            "schema": ASSOCIATIONS_SCHEMA,
+            "stamp": {"sec": int(stamp_sec), "nanosec": int(stamp_nanosec)},
+            "final": bool(final),
+            "method": str(method),
+            "objects": objects,
+            "unmatched_reference_ids": [int(i) for i in assignment.unmatched_reference_ids],
+        }

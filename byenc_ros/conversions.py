@@ -1,0 +1,320 @@
+"""ROS message <-> numpy conversions for Image, CameraInfo, PoseStamped and PointCloud2.
+
+Pure functions, no rclpy import: they read any object with the ROS field names, so they serve
+rclpy messages in the nodes and rosbags messages in the offline tools alike. Builders return
+plain field dictionaries that each side turns into its own message class.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from byenc_ros.frames import Frame
+
+
+class ConversionError(ValueError):
+    """A message that cannot be converted; the text says why."""
+
+
+@dataclass(frozen=True)
+class ImageEncoding:
+    """Element type and channel count of a sensor_msgs/Image encoding."""
+
+    dtype: np.dtype
+    channels: int
+
+
+IMAGE_ENCODINGS: dict[str, ImageEncoding] = {
+    "rgb8": ImageEncoding(np.dtype(np.uint8), 3),
+    "bgr8": ImageEncoding(np.dtype(np.uint8), 3),
+    "rgba8": ImageEncoding(np.dtype(np.uint8), 4),
+    "bgra8": ImageEncoding(np.dtype(np.uint8), 4),
+    "mono8": ImageEncoding(np.dtype(np.uint8), 1),
+    "8UC1": ImageEncoding(np.dtype(np.uint8), 1),
+    "mono16": ImageEncoding(np.dtype(np.uint16), 1),
+    "16UC1": ImageEncoding(np.dtype(np.uint16), 1),
+    "32SC1": ImageEncoding(np.dtype(np.int32), 1),
+    "32FC1": ImageEncoding(np.dtype(np.float32), 1),
+}
+COLOR_ENCODINGS = ("rgb8", "bgr8", "rgba8", "bgra8")
+DEPTH_ENCODINGS = ("16UC1", "32FC1")
+INSTANCE_ENCODINGS = ("16UC1", "32SC1", "mono16", "8UC1", "mono8")
+
+QUATERNION_NORM_TOLERANCE = 1e-2
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """builtin_interfaces/Time -> integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(stamp_ns: int) -> tuple[int, int]:
+    """Integer nanoseconds -> (sec, nanosec)."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return sec, nanosec
+
+
+def _as_uint8(data: Any) -> np.ndarray:
+    """A flat uint8 view of a message's data field (numpy array, array.array, bytes or list)."""
+    if isinstance(data, np.ndarray):
+        return data.reshape(-1).view(np.uint8)
+    if isinstance(data, list):
+        return np.asarray(data, dtype=np.uint8)
+    return np.frombuffer(data, dtype=np.uint8)
+
+
+def image_to_array(msg: Any) -> np.ndarray:
+    """sensor_msgs/Image -> (H, W) or (H, W, C) array in native byte order, honouring step and endianness."""
+    encoding = IMAGE_ENCODINGS.get(msg.encoding)
+    if encoding is None:
+        raise ConversionError(f"unsupported image encoding '{msg.encoding}'")
+    height, width, step = int(msg.height), int(msg.width), int(msg.step)
+    row_bytes = width * encoding.channels * encoding.dtype.itemsize
+    if height == 0 or width == 0:
+        raise ConversionError("empty image (0 height or width)")
+    if step < row_bytes:
+        raise ConversionError(f"image step {step} is smaller than a row ({row_bytes} bytes)")
+    raw = _as_uint8(msg.data)
+    if raw.size < step * (height - 1) + row_bytes:
+        raise ConversionError(f"image data has {raw.size} bytes, expected {step * height}")
+    dtype = encoding.dtype.newbyteorder(">" if msg.is_bigendian else "<")
+    itemsize = dtype.itemsize
+    # numpy views need aligned strides; copy rows out when step padding breaks alignment.
+    rows = np.lib.stride_tricks.as_strided(raw, shape=(height, row_bytes), strides=(step, 1))
+    values = np.ascontiguousarray(rows).view(dtype).reshape(height, width, encoding.channels)
+    if itemsize > 1:
+        values = values.astype(encoding.dtype.newbyteorder("="), copy=False)
+    return values[:, :, 0] if encoding.channels == 1 else values
+
+
+def rgb_from_image(msg: Any) -> np.ndarray:
+    """Colour image -> (H, W, 3) uint8 RGB."""
+    if msg.encoding not in COLOR_ENCODINGS:
+        raise ConversionError(f"colour image has encoding '{msg.encoding}', expected one of {COLOR_ENCODINGS}")
+    pixels = image_to_array(msg)
+    if msg.encoding.startswith("bgr"):
+        pixels = pixels[:, :, 2::-1]
+    return np.ascontiguousarray(pixels[:, :, :3])
+
+
+def depth_from_image(msg: Any) -> np.ndarray:
+    """Depth image (16UC1 mm or 32FC1 m) -> (H, W) float32 metres with 0 where invalid."""
+    if msg.encoding not in DEPTH_ENCODINGS:
+        raise ConversionError(f"depth image has encoding '{msg.encoding}', expected one of {DEPTH_ENCODINGS}")
+    values = image_to_array(msg)
+    if msg.encoding == "16UC1":
+        return values.astype(np.float32) * np.float32(0.001)
+    depth = values.astype(np.float32, copy=True)
+    depth[~np.isfinite(depth) | (depth < 0.0)] = 0.0
+    return depth
+
+
+def instances_from_image(msg: Any) -> np.ndarray:
+    """Instance-id image -> (H, W) int32, 0 where no instance (negative ids count as none)."""
+    if msg.encoding not in INSTANCE_ENCODINGS:
+        raise ConversionError(
+            f"instance image has encoding '{msg.encoding}', expected one of {INSTANCE_ENCODINGS}"
+        )
+    ids = image_to_array(msg).astype(np.int32)
+    ids[ids < 0] = 0
+    return ids
+
+
+def intrinsics_from_camera_info(msg: Any) -> np.ndarray:
+    """sensor_msgs/CameraInfo -> (3, 3) float64 K; rejects an all-zero or non-finite K."""
+    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
+    if not np.all(np.isfinite(K)) or K[0, 0] <= 0.0 or K[1, 1] <= 0.0:
+        raise ConversionError("camera_info K is zero or invalid (fx, fy must be positive)")
+    return K
+
+
+def quaternion_to_rotation(x: float, y: float, z: float, w: float) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) -> (3, 3) rotation matrix."""
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
+    """(3, 3) rotation matrix -> unit quaternion (x, y, z, w)."""
+    trace = float(np.trace(R))
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    return float(x), float(y), float(z), float(w)
+
+
+def pose_to_matrix(pose: Any) -> np.ndarray:
+    """geometry_msgs/Pose -> (4, 4) float64; rejects NaN and clearly non-unit quaternions."""
+    p, q = pose.position, pose.orientation
+    values = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+    if not np.all(np.isfinite(values)):
+        raise ConversionError("pose contains NaN or inf")
+    norm = float(np.linalg.norm(values[3:]))
+    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+        raise ConversionError(f"pose quaternion is not unit length (norm {norm:.4f})")
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_rotation(*(values[3:] / norm))
+    T[:3, 3] = values[:3]
+    return T
+
+
+def matrix_to_pose_fields(T: np.ndarray) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    """(4, 4) pose -> ((x, y, z), (qx, qy, qz, qw))."""
+    position = (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]))
+    return position, rotation_to_quaternion(T[:3, :3])
+
+
+def frame_from_messages(color: Any, depth: Any, instances: Any, camera_info: Any, pose_stamped: Any) -> Frame:
+    """The five contract messages of one frame -> Frame; raises ConversionError naming the problem."""
+    rgb = rgb_from_image(color)
+    depth_m = depth_from_image(depth)
+    ids = instances_from_image(instances)
+    if rgb.shape[:2] != depth_m.shape or ids.shape != depth_m.shape:
+        raise ConversionError(
+            f"image sizes differ: colour {rgb.shape[1]}x{rgb.shape[0]}, depth {depth_m.shape[1]}x"
+            f"{depth_m.shape[0]}, instances {ids.shape[1]}x{ids.shape[0]}"
+        )
+    K = intrinsics_from_camera_info(camera_info)
+    if int(camera_info.width) and int(camera_info.height) and (
+        int(camera_info.width), int(camera_info.height)) != (depth_m.shape[1], depth_m.shape[0]):
+        raise ConversionError(
+            f"camera_info is {camera_info.width}x{camera_info.height}, images are "
+            f"{depth_m.shape[1]}x{depth_m.shape[0]}"
+        )
+    return Frame(
+        stamp_ns=stamp_to_ns(color.header.stamp),
+        rgb=rgb,
+        depth_m=depth_m,
+        instances=ids,
+        K=K,
+        T_world_cam=pose_to_matrix(pose_stamped.pose),
+    )
+
+
+def image_fields(array: np.ndarray, encoding: str) -> dict[str, Any]:
+    """numpy image -> Image fields (height, width, encoding, is_bigendian, step, data as flat uint8)."""
+    spec = IMAGE_ENCODINGS.get(encoding)
+    if spec is None:
+        raise ConversionError(f"unsupported image encoding '{encoding}'")
+    pixels = np.ascontiguousarray(array, dtype=spec.dtype.newbyteorder("<"))
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    if pixels.shape[2] != spec.channels:
+        raise ConversionError(f"{encoding} needs {spec.channels} channels, array has {pixels.shape[2]}")
+    height, width = pixels.shape[:2]
+    return {
+        "height": height,
+        "width": width,
+        "encoding": encoding,
+        "is_bigendian": 0,
+        "step": width * spec.channels * spec.dtype.itemsize,
+        "data": pixels.reshape(-1).view(np.uint8),
+    }
+
+
+def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:
+    """float metres (0/NaN invalid) -> uint16 millimetres (0 invalid), clipped to 65.535 m."""
+    depth = np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0)
+    return np.clip(np.rint(depth * 1000.0), 0, 65535).astype(np.uint16)
+
+
+def camera_info_fields(K: np.ndarray, width: int, height: int) -> dict[str, Any]:
+    """Pinhole, rectified CameraInfo fields (roi omitted: it is a nested message)."""
+    P = np.zeros((3, 4))
+    P[:3, :3] = K
+    return {
+        "height": int(height),
+        "width": int(width),
+        "distortion_model": "plumb_bob",
+        "d": np.zeros(5),
+        "k": np.asarray(K, dtype=np.float64).reshape(-1),
+        "r": np.eye(3).reshape(-1),
+        "p": P.reshape(-1),
+        "binning_x": 0,
+        "binning_y": 0,
+    }
+
+
+# sensor_msgs/PointField datatypes
+POINTFIELD_DTYPES: dict[int, np.dtype] = {
+    1: np.dtype(np.int8),
+    2: np.dtype(np.uint8),
+    3: np.dtype(np.int16),
+    4: np.dtype(np.uint16),
+    5: np.dtype(np.int32),
+    6: np.dtype(np.uint32),
+    7: np.dtype(np.float32),
+    8: np.dtype(np.float64),
+}
+FLOAT32, UINT32 = 7, 6
+
+# (name, offset, datatype, count) of the clouds this package publishes: x, y, z, packed rgb, instance_id.
+CLOUD_FIELDS: tuple[tuple[str, int, int, int], ...] = (
+    ("x", 0, FLOAT32, 1),
+    ("y", 4, FLOAT32, 1),
+    ("z", 8, FLOAT32, 1),
+    ("rgb", 12, FLOAT32, 1),
+    ("instance_id", 16, UINT32, 1),
+)
+CLOUD_POINT_STEP = 20
+_CLOUD_DTYPE = np.dtype(
+    {"names": ["x", "y", "z", "rgb", "instance_id"],
+     "formats": ["<f4", "<f4", "<f4", "<u4", "<u4"],
+     "offsets": [0, 4, 8, 12, 16], "itemsize": CLOUD_POINT_STEP}
+)
+
+
+def pack_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> np.ndarray:
+    """(N,3) xyz, (N,3) uint8 or [0,1] float rgb, (N,) ids -> flat uint8 PointCloud2 data (CLOUD_FIELDS)."""
+    colour = np.asarray(rgb)
+    if colour.dtype != np.uint8:
+        colour = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8)
+    colour = colour.astype(np.uint32)
+    points = np.empty(len(xyz), dtype=_CLOUD_DTYPE)
+    points["x"], points["y"], points["z"] = (np.asarray(xyz, dtype=np.float32)[:, i] for i in range(3))
+    points["rgb"] = (colour[:, 0] << 16) | (colour[:, 1] << 8) | colour[:, 2]
+    points["instance_id"] = np.asarray(instance_ids, dtype=np.uint32)
+    return points.view(np.uint8).reshape(-1)
+
+
+def unpack_cloud(msg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PointCloud2 with x, y, z, rgb, instance_id -> (N,3) float32 xyz, (N,3) uint8 rgb, (N,) int64 ids."""
+    offsets = {f.name: (int(f.offset), int(f.datatype)) for f in msg.fields}
+    missing = [name for name, *_ in CLOUD_FIELDS if name not in offsets]
+    if missing:
+        raise ConversionError(f"point cloud lacks fields {missing}")
+    count = int(msg.width) * int(msg.height)
+    point_step, row_step = int(msg.point_step), int(msg.row_step)
+    raw = _as_uint8(msg.data)
+    if raw.size < row_step * int(msg.height) or row_step < point_step * int(msg.width):
+        raise ConversionError(f"point cloud data has {raw.size} bytes, expected {row_step * int(msg.height)}")
+    rows = raw[: row_step * int(msg.height)].reshape(int(msg.height), row_step)[:, : point_step * int(msg.width)]
+    points = np.ascontiguousarray(rows).reshape(count, point_step)
+    order = ">" if msg.is_bigendian else "<"
+
+    def column(name: str, as_dtype: np.dtype | None = None) -> np.ndarray:
+        offset, datatype = offsets[name]
+        dtype = (as_dtype or POINTFIELD_DTYPES[datatype]).newbyteorder(order)
+        return np.ascontiguousarray(points[:, offset : offset + dtype.itemsize]).view(dtype).reshape(count)
+
+    xyz = np.stack([column(axis).astype(np.float32) for axis in "xyz"], axis=1)
+    packed = column("rgb", np.dtype(np.uint32)).astype(np.uint32)
+    rgb = np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1).astype(np.uint8)
+    return xyz, rgb, column("instance_id").astype(np.int64)

@@ -1,0 +1,34 @@
+"""ament_python setup for byenc_ros."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "byenc_ros"
+
+CONSOLE_SCRIPTS = {
+    "simulate": "byenc_ros.cli.simulate:main",
+    "build_map": "byenc_ros.cli.build_map:main",
+}
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/msg_schemas", glob("msg_schemas/*.json")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    maintainer="byenc_ros maintainers",
+    maintainer_email="byenc-maintainers@example.com",
+    description="BYE per-scene encoder object association for ROS 2.",
+    license="Apache-2.0",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [f"{name} = {target}" for name, target in CONSOLE_SCRIPTS.items()],
+    },
+)
