@@ -121,10 +121,11 @@ class InstanceMap:
     def _fuse(self, instance_id: int) -> None:
         parts = self._pending.pop(instance_id, [])
         self._pending_points.pop(instance_id, None)
+        if not parts:
+            return
         if instance_id in self._fused:
             parts.append(self._fused[instance_id])
-        if parts:
-            self._fused[instance_id] = voxel_downsample(np.vstack(parts), self.config.voxel_size_m)
+        self._fused[instance_id] = voxel_downsample(np.vstack(parts), self.config.voxel_size_m)
 
     @property
     def instance_ids(self) -> list[int]:
