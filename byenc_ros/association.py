@@ -41,7 +41,13 @@ class ScoreMatrix:
     def __post_init__(self) -> None:
         new_ids = _unique_ids(self.new_ids, "new ids")
         reference_ids = _unique_ids(self.reference_ids, "reference ids")
-        scores = np.array(self.scores, dtype=np.float64, copy=True).reshape(len(new_ids), len(reference_ids))
+        scores = np.array(self.scores, dtype=np.float64, copy=True)
+        if scores.size == 0:
+            scores = scores.reshape(len(new_ids), len(reference_ids))
+        if scores.shape != (len(new_ids), len(reference_ids)):
+            raise ValueError(
+                f"scores {scores.shape} do not match {len(new_ids)} new x {len(reference_ids)} reference ids"
+            )
         if not np.isfinite(scores).all():
             raise ValueError("score matrix contains NaN or inf")
         object.__setattr__(self, "new_ids", new_ids)
@@ -111,7 +117,9 @@ class AssociationState:
         new_id = int(new_id)
         if new_id < 1:
             raise ValueError(f"new id must be >= 1 (0 means no instance), got {new_id}")
-        neighbours = np.asarray(neighbour_reference_ids, dtype=np.int64).ravel()
+        neighbours = np.asarray(neighbour_reference_ids, dtype=np.int64)
+        if neighbours.ndim != 1:
+            raise ValueError(f"neighbour ids of one observation must be 1-D, got shape {neighbours.shape}")
         columns = np.searchsorted(self._reference_ids, neighbours)
         known = (columns < len(self._reference_ids)) & (
             self._reference_ids[np.minimum(columns, len(self._reference_ids) - 1)] == neighbours

@@ -17,6 +17,7 @@ from typing import Any
 import yaml
 from mcap.reader import make_reader
 from rosbags.rosbag2 import StoragePlugin, Writer
+from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys import Stores, get_typestore
 
 from byenc_ros.conversions import (
@@ -212,13 +213,15 @@ def frame_messages(frame: Frame) -> dict[str, Any]:
 
 
 def write_trial(path: Path, frames: Iterable[Frame], topics: TrialTopics = TrialTopics()) -> int:
-    """Write Frames as a contract trial bag (rosbag2 directory, MCAP); returns the frame count."""
+    """Write Frames as a contract trial bag (rosbag2 directory, MCAP with zstd chunks); returns the frame count."""
     path = Path(path)
     if path.exists():
         raise BagError(f"{path} exists already")
     path.parent.mkdir(parents=True, exist_ok=True)
     count = 0
-    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+    writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
+    writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with writer:
         connections = {
             key: writer.add_connection(topic, TOPIC_TYPES[key], typestore=TYPESTORE)
             for key, topic in topics.by_key().items()

@@ -94,7 +94,8 @@ class MemoryBank:
 
     def query(self, embeddings: np.ndarray, k: int = DEFAULT_K) -> tuple[np.ndarray, np.ndarray]:
         """Exact kNN: instance ids (Q, k) int64 and Euclidean distances (Q, k) float32 of the k nearest
-        bank entries of each query, nearest first (ties: lower bank index first). k is capped at len(self)."""
+        bank entries of each query, nearest first (equal distances: lower bank index first).
+        k is capped at len(self)."""
         queries = np.asarray(embeddings, dtype=np.float32)
         if queries.ndim != 2 or queries.shape[1] != self.dim:
             raise ValueError(f"queries must be (Q, {self.dim}), got shape {queries.shape}")
