@@ -77,3 +77,18 @@ def test_build_map_command_writes_map_table_and_png(tmp_path: Path, capsys):
     png = (tmp_path / "map" / "instance_map.png").read_bytes()
     assert png.startswith(b"\x89PNG") and len(png) > 10_000
     assert build_map_main(["--bag", str(tmp_path / "nothing"), "--out", str(tmp_path / "x")]) == 2
+
+
+def test_simulated_trials_map_every_gt_object_within_5_cm(tmp_path: Path):
+    from byenc_ros.bag_io import read_trial
+    from byenc_ros.simulator import simulate
+
+    gt = simulate(tmp_path, seed=3, frames=40, width=320, height=240).ground_truth
+    assert len(gt["objects"]) >= 10
+    maps = {trial: InstanceMap().integrate_all(read_trial(tmp_path / trial)) for trial in ("reference", "new")}
+    assert not set(maps["reference"].instance_ids) & set(maps["new"].instance_ids)
+    for item in gt["objects"]:
+        for trial in ("reference", "new"):
+            centroid = maps[trial].instance_cloud(item[f"{trial}_id"])[:, :3].mean(axis=0)
+            error = np.linalg.norm(centroid - np.asarray(item[f"{trial}_position"]))
+            assert error < 0.05, (trial, item["name"], error)

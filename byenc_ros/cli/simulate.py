@@ -1,0 +1,73 @@
+"""`simulate --out DIR --seed S`: simulated exploration trials DIR/reference, DIR/new and DIR/gt.json."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections import Counter
+from pathlib import Path
+
+from byenc_ros.simulator import DEFAULT_DEPTH_NOISE_M, TRIALS, Realism, SimulationReport, simulate
+
+REALISM_FLAGS = {
+    "palette": "distinct saturated colours instead of the household palette",
+    "near_duplicates": "no near-duplicate groups (every object has its own mesh)",
+    "lighting_change": "same light, exposure and white balance in both trials",
+    "depth_noise": "exact depth",
+    "mask_noise": "exact mask borders",
+}
+
+
+def summary(report: SimulationReport, out_dir: Path) -> str:
+    gt = report.ground_truth
+    tags = Counter(tag for obj in gt["objects"] for tag in obj["tags"])
+    lines = [f"{trial.name:>9}: {trial.frames} frames, {trial.seconds:.1f} s, {trial.bag_bytes / 1e6:.1f} MB "
+             f"-> {trial.path}" for trial in report.trials]
+    lines.append(f"objects seen in both trials: {len(gt['objects'])} (moved {report.moved_count}), "
+                 f"added {len(gt['added'])}, removed {len(gt['removed'])}; tags: "
+                 + (", ".join(f"{tag} {n}" for tag, n in sorted(tags.items())) or "none"))
+    lines.append(f"wrote {out_dir / 'gt.json'}")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="simulate", description=__doc__)
+    parser.add_argument("--out", type=Path, required=True, help="output directory")
+    parser.add_argument("--seed", type=int, required=True, help="scene seed (same seed, same output)")
+    parser.add_argument("--frames", type=int, default=300, help="frames per trial at 10 Hz (default 300)")
+    parser.add_argument("--width", type=int, default=640, help="image width (default 640)")
+    parser.add_argument("--height", type=int, default=480, help="image height (default 480)")
+    parser.add_argument("--objects", type=int, default=None,
+                        help="movable objects (default: 15-30, drawn from the seed)")
+    parser.add_argument("--move-fraction", type=float, default=0.5,
+                        help="fraction of the objects kept in the new trial that move (default 0.5)")
+    parser.add_argument("--add", type=int, default=0, help="objects added in the new trial (default 0)")
+    parser.add_argument("--remove", type=int, default=0, help="reference objects absent from the new trial")
+    parser.add_argument("--depth-noise", type=float, default=DEFAULT_DEPTH_NOISE_M, metavar="SIGMA",
+                        help=f"depth noise sigma at 1 m, grows as z^2 [m] (default {DEFAULT_DEPTH_NOISE_M})")
+    parser.add_argument("--easy", action="store_true", help="turn every realism option off")
+    for name, meaning in REALISM_FLAGS.items():
+        parser.add_argument(f"--no-{name.replace('_', '-')}", dest=name, action="store_false", help=meaning)
+    args = parser.parse_args(argv)
+    realism = Realism(**{name: getattr(args, name) for name in REALISM_FLAGS})
+    if args.easy:
+        realism = Realism.easy()
+    existing = [str(args.out / trial) for trial in TRIALS if (args.out / trial).exists()]
+    if existing:
+        print(f"simulate: {', '.join(existing)} exist already; choose another --out", file=sys.stderr)
+        return 2
+    print(f"simulate: seed {args.seed}, {args.width}x{args.height}, {args.frames} frames per trial "
+          f"-> {args.out}")
+    try:
+        report = simulate(args.out, args.seed, frames=args.frames, width=args.width, height=args.height,
+                          move_fraction=args.move_fraction, add=args.add, remove=args.remove,
+                          depth_noise=args.depth_noise, realism=realism, num_objects=args.objects)
+    except ValueError as error:
+        print(f"simulate: {error}", file=sys.stderr)
+        return 2
+    print(summary(report, args.out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
