@@ -31,6 +31,8 @@ class MapConfig:
     outlier_mad_scale: float = 4.0
     outlier_min_m: float = 0.05
     keep_observations: bool = True
+    colour_constancy: bool = True
+    grey_level: float = 0.4
 
 
 def backproject_masks(frame: Frame, config: MapConfig) -> dict[int, np.ndarray]:
@@ -76,7 +78,12 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 
 
 class InstanceMap:
-    """World-frame instance clouds fused from masks, with the partial observations behind them."""
+    """World-frame instance clouds fused from masks, with the partial observations behind them.
+
+    With colour_constancy, observation colours are white-balanced by a running grey-world estimate
+    (mean RGB of all frames so far), so exposure and white-balance changes between trials cancel;
+    fused instance clouds keep the raw colours.
+    """
 
     def __init__(self, config: MapConfig = MapConfig()):
         self.config = config
@@ -86,15 +93,23 @@ class InstanceMap:
         self.observation_counts: dict[int, int] = {}
         self.observations: list[Observation] = []
         self.frames_integrated = 0
+        self._colour_sum = np.zeros(3)
+
+    def _colour_gain(self, frame: Frame) -> np.ndarray:
+        """Per-channel gain that maps the running grey-world illuminant to grey_level."""
+        self._colour_sum += frame.rgb.reshape(-1, 3).mean(axis=0) / 255.0
+        illuminant = np.maximum(self._colour_sum / (self.frames_integrated + 1), 1e-3)
+        return (self.config.grey_level / illuminant).astype(np.float32)
 
     def integrate(self, frame: Frame) -> list[Observation]:
         """Add one frame; returns its partial observations (one per usable mask)."""
         R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
+        gain = self._colour_gain(frame) if self.config.colour_constancy else np.ones(3, np.float32)
         observations = []
         for instance_id, points in backproject_masks(frame, self.config).items():
             world = points[:, :3].astype(np.float64) @ R.T + t
             mean = points[:, :3].mean(axis=0)
-            centred = np.hstack([points[:, :3] - mean, points[:, 3:]]).astype(np.float32)
+            centred = np.hstack([points[:, :3] - mean, np.minimum(points[:, 3:] * gain, 1.0)]).astype(np.float32)
             observation = Observation(instance_id, frame.stamp_ns, centred, world.mean(axis=0))
             observations.append(observation)
             self._add_points(instance_id, np.hstack([world, points[:, 3:]]).astype(np.float32))
@@ -119,22 +134,31 @@ class InstanceMap:
             self._fuse(instance_id)
 
     def _fuse(self, instance_id: int) -> None:
-        parts = self._pending.pop(instance_id, [])
+        if self._pending.get(instance_id):
+            self._fused[instance_id] = self._fused_cloud(instance_id)
+        self._pending.pop(instance_id, None)
         self._pending_points.pop(instance_id, None)
+
+    def _fused_cloud(self, instance_id: int) -> np.ndarray:
+        """Pending parts fused with the stored cloud, without storing the result."""
+        parts = list(self._pending.get(instance_id, []))
         if not parts:
-            return
+            return self._fused[instance_id]
         if instance_id in self._fused:
             parts.append(self._fused[instance_id])
-        self._fused[instance_id] = voxel_downsample(np.vstack(parts), self.config.voxel_size_m)
+        return voxel_downsample(np.vstack(parts), self.config.voxel_size_m)
 
     @property
     def instance_ids(self) -> list[int]:
         return sorted(set(self._fused) | set(self._pending))
 
     def instance_cloud(self, instance_id: int) -> np.ndarray:
-        """(N, 6) float32 world XYZ + RGB of one instance, voxel-downsampled."""
-        self._fuse(instance_id)
-        return self._fused[instance_id]
+        """(N, 6) float32 world XYZ + RGB of one instance, voxel-downsampled.
+
+        Reading does not change the map, so a map read while it grows (the live mapper) ends up
+        identical to one read only at the end (the offline evaluator).
+        """
+        return self._fused_cloud(instance_id)
 
     def instance_clouds(self) -> dict[int, np.ndarray]:
         return {instance_id: self.instance_cloud(instance_id) for instance_id in self.instance_ids}

@@ -92,3 +92,17 @@ def test_simulated_trials_map_every_gt_object_within_5_cm(tmp_path: Path):
             centroid = maps[trial].instance_cloud(item[f"{trial}_id"])[:, :3].mean(axis=0)
             error = np.linalg.norm(centroid - np.asarray(item[f"{trial}_position"]))
             assert error < 0.05, (trial, item["name"], error)
+
+
+def test_colour_constancy_cancels_a_global_exposure_and_white_balance_change():
+    frames = [plane_frame(i) for i in range(3)]
+    shifted = [plane_frame(i) for i in range(3)]
+    gain = np.array([0.7, 0.9, 1.1])
+    for frame in shifted:
+        frame.rgb = np.clip(np.rint(frame.rgb * gain * 0.8), 0, 255).astype(np.uint8)
+    plain = InstanceMap().integrate_all(frames).observations
+    changed = InstanceMap().integrate_all(shifted).observations
+    unclipped = (plain[-1].points[:, 3:] < 0.95).all(axis=1)
+    np.testing.assert_allclose(changed[-1].points[unclipped, 3:], plain[-1].points[unclipped, 3:], atol=0.03)
+    raw = InstanceMap(MapConfig(colour_constancy=False)).integrate_all(shifted).observations
+    assert np.abs(raw[-1].points[unclipped, 3:] - plain[-1].points[unclipped, 3:]).mean() > 0.05
