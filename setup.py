@@ -9,6 +9,14 @@ PACKAGE = "byenc_ros"
 CONSOLE_SCRIPTS = {
     "simulate": "byenc_ros.cli.simulate:main",
     "build_map": "byenc_ros.cli.build_map:main",
+    "trainer": "byenc_ros.cli.trainer:main",
+    "evaluate": "byenc_ros.cli.evaluate:main",
+    "mapper": "byenc_ros.nodes.mapper_node:main",
+    "encoder": "byenc_ros.nodes.encoder_node:main",
+    "association": "byenc_ros.nodes.association_node:main",
+    "pipeline": "byenc_ros.nodes.pipeline:main",
+    "play": "byenc_ros.cli.play:main",
+    "listen": "byenc_ros.cli.listen:main",
 }
 
 setup(
@@ -18,7 +26,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
         (f"share/{PACKAGE}/msg_schemas", glob("msg_schemas/*.json")),
     ],
     install_requires=["setuptools"],

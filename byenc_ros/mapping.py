@@ -82,7 +82,8 @@ class InstanceMap:
 
     With colour_constancy, observation colours are white-balanced by a running grey-world estimate
     (mean RGB of all frames so far), so exposure and white-balance changes between trials cancel;
-    fused instance clouds keep the raw colours.
+    fused instance clouds keep the raw colours. Observation colours stay on the 8-bit grid (k / 255), so
+    they cross /byenc/observations (packed rgb) unchanged and the live encoder sees what the offline one does.
     """
 
     def __init__(self, config: MapConfig = MapConfig()):
@@ -109,7 +110,8 @@ class InstanceMap:
         for instance_id, points in backproject_masks(frame, self.config).items():
             world = points[:, :3].astype(np.float64) @ R.T + t
             mean = points[:, :3].mean(axis=0)
-            centred = np.hstack([points[:, :3] - mean, np.minimum(points[:, 3:] * gain, 1.0)]).astype(np.float32)
+            colour = np.rint(np.minimum(points[:, 3:] * gain, 1.0) * 255) / 255  # 8 bit, as in a PointCloud2 rgb
+            centred = np.hstack([points[:, :3] - mean, colour]).astype(np.float32)
             observation = Observation(instance_id, frame.stamp_ns, centred, world.mean(axis=0))
             observations.append(observation)
             self._add_points(instance_id, np.hstack([world, points[:, 3:]]).astype(np.float32))

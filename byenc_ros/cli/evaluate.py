@@ -1,0 +1,100 @@
+"""`evaluate --model MODEL_DIR --bag NEW`: associate a new trial offline; with --gt, success rates."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from byenc_ros.bag_io import BagError, TrialReader
+from byenc_ros.bank import BankError
+from byenc_ros.checkpoint import CheckpointError
+from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, topics_from_args
+from byenc_ros.evaluation import (
+    DEFAULT_METHOD,
+    METHODS,
+    assign,
+    associate_trial,
+    associations_payload,
+    draw_success_chart,
+    load_gt,
+    success,
+    success_table,
+)
+from byenc_ros.scene_model import SceneModel
+from byenc_ros.schemas import validate
+from byenc_ros.scores import ScoreProviderError
+
+GT_METHODS = ("bye-majority", "bye", "bye+appearance", "appearance")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="evaluate", description=__doc__)
+    parser.add_argument("--model", type=Path, nargs="+", required=True,
+                        help="model directory (several: compared in one run; the first writes --output)")
+    parser.add_argument("--bag", type=Path, required=True, help="new trial bag")
+    parser.add_argument("--gt", type=Path, help="gt.json of a simulated scene: print success rates")
+    parser.add_argument("--output", type=Path, help="write the final associations payload (JSON)")
+    parser.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                        help=f"method of the --output payload (default {DEFAULT_METHOD})")
+    parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(GT_METHODS),
+                        help="methods compared with --gt")
+    parser.add_argument("--k", type=int, default=10, help="neighbours per observation (default 10)")
+    parser.add_argument("--weight", type=float, default=1.0, help="w in A = A_BYE + w * A_other (default 1)")
+    parser.add_argument("--clip-weights", type=Path, help="open_clip weights on disk for the clip methods")
+    parser.add_argument("--chart", type=Path, help="success bar chart PNG (default next to --output or ./)")
+    parser.add_argument("--report", type=Path, help="write success rates as JSON")
+    parser.add_argument("--device", default="auto", help="torch device (auto, cpu, cuda)")
+    add_trial_arguments(parser)
+    args = parser.parse_args(argv)
+    configure_logging(args.verbose)
+    options = {"clip": {"weights": args.clip_weights}} if args.clip_weights else {}
+    try:
+        gt = load_gt(args.gt) if args.gt else None
+        reports, payload = [], None
+        reported_model_free: set[str] = set()  # appearance/clip alone do not depend on the model
+        for n, model_dir in enumerate(args.model):
+            model = SceneModel.load(model_dir, args.device)
+            reader = TrialReader(args.bag, topics_from_args(args), args.slop)
+            trial = associate_trial(model, reader, args.k, map_config_from_args(args))
+            arch = model.embedding.encoder.__class__.__name__
+            label = arch if len(args.model) == 1 else f"{arch}[{model_dir.name}]"
+            wanted = ([args.method] if n == 0 else []) + (args.methods if gt else [])
+            for method in dict.fromkeys(wanted):
+                model_free = not method.startswith("bye")
+                if model_free and method in reported_model_free:
+                    continue
+                assignment = assign(method, trial, model.reference_clouds, args.weight,
+                                    options.get(method.removeprefix("bye+")))
+                if n == 0 and method == args.method:
+                    payload = associations_payload(trial, method, assignment)
+                if gt and method in args.methods:
+                    name = method if model_free else f"{label} {method}"
+                    reports.append(success(gt, assignment, name))
+                    if model_free:
+                        reported_model_free.add(method)
+            print(f"{label}: {len(trial.state.new_ids)} new instances from {reader.stats.frames} frames "
+                  f"({reader.stats.skipped_total} skipped)")
+    except (BagError, CheckpointError, BankError, ScoreProviderError, ValueError, FileNotFoundError) as error:
+        print(f"evaluate: {error}", file=sys.stderr)
+        return 2
+    if args.output:
+        validate(payload, "associations")
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(json.dumps(payload, indent=1))
+        print(f"wrote {args.output} ({args.method})")
+    if gt:
+        print(success_table(reports))
+        chart = args.chart or (args.output.parent if args.output else Path(".")) / "success.png"
+        draw_success_chart(reports, chart, f"scene {gt.get('scene_seed')}: association success")
+        print(f"wrote {chart}")
+        if args.report:
+            args.report.write_text(json.dumps({r.method: {
+                "correct": r.correct, "total": r.total, "by_category": dict(r.by_category),
+                "by_tag": dict(r.by_tag)} for r in reports}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

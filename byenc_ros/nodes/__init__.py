@@ -1,0 +1,1 @@
+"""Live rclpy nodes: thin adapters between ROS topics and the pure core."""

@@ -1,0 +1,161 @@
+"""Issue 4 §2, real processes over real DDS: simulate -> trainer -> the installed node executables (separate
+processes, or `pipeline`) -> `play` the new trial -> a separate `listen` subscriber process.
+
+Asserts: running updates arrive during the replay with growing tallies, a final message arrives, its assignment
+is the one `evaluate` writes for the same bag and model, and a subscriber that joins afterwards still gets it.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import yaml
+from ros_helpers import NodeProcess, Probe, colcon_install, environment, installed, ros_environment, stop_all
+
+from byenc_ros.cli import evaluate, trainer
+from byenc_ros.simulator import simulate
+
+pytestmark = pytest.mark.slow
+
+TINY_TRAINING = {"arch": "pointnet", "encoder": {"point_widths": [32, 64, 128], "global_widths": [64]},
+                 "num_points": 64, "batch_size": 16, "max_iterations": 20, "val_every": 10, "progress": False,
+                 "device": "cpu", "num_threads": 2}
+IDLE_TIMEOUT_S = 5.0  # a final message mid-replay would need a 5 s stall
+STARTUP_TIMEOUT_S = 90.0
+
+
+@pytest.fixture(scope="module")
+def install(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return colcon_install(tmp_path_factory.mktemp("colcon"))
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("scene")
+    simulate(out, 5, frames=50, width=160, height=120, num_objects=10)
+    return out
+
+
+@pytest.fixture(scope="module")
+def model(scene: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    work = tmp_path_factory.mktemp("model")
+    config = work / "tiny.yaml"
+    config.write_text(yaml.safe_dump(TINY_TRAINING))
+    assert trainer.main(["--bag", str(scene / "reference"), "--out", str(work / "model"), "--config",
+                         str(config), "--no-progress"]) == 0
+    return work / "model"
+
+
+@pytest.fixture(scope="module")
+def offline(model: Path, scene: Path, tmp_path_factory: pytest.TempPathFactory) -> dict:
+    output = tmp_path_factory.mktemp("evaluate") / "associations.json"
+    assert evaluate.main(["--model", str(model), "--bag", str(scene / "new"), "--device", "cpu",
+                          "--output", str(output)]) == 0
+    return json.loads(output.read_text())
+
+
+@dataclass
+class LiveRun:
+    records: list[dict]  # {"received_ns", "payload"} of every update the listener got, in order
+    logs: str  # of the nodes, for failure messages
+    play_started_ns: int
+    play_ended_ns: int
+    late_final: dict
+
+
+def wait_for_graph(probe: Probe, expected: dict[str, str], processes: list[NodeProcess]) -> None:
+    """Until every topic has a subscription by the named node (so no frame is published into the void)."""
+    def ready() -> bool:
+        exited = [p for p in processes if p.process.poll() is not None]
+        if exited:
+            raise AssertionError(f"{exited[0].command[-1]} exited early:\n{exited[0].log()}")
+        return all(any(i.node_name == node for i in probe.node.get_subscriptions_info_by_topic(topic))
+                   for topic, node in expected.items())
+    probe.wait_until(ready, STARTUP_TIMEOUT_S,
+                     lambda: f"the nodes to subscribe to {expected}\n" + "\n".join(p.log() for p in processes))
+
+
+def run_live(install: Path, model: Path, scene: Path, work: Path, executables: list[str], offset: int) -> LiveRun:
+    env = ros_environment(offset, source_tree=False)
+    parameters = ["--ros-args", "--params-file", str(install / "byenc_ros" / "share" / "byenc_ros" / "config" /
+                                                     "byenc.yaml"),
+                  "-p", f"model_dir:={model}", "-p", "device:=cpu", "-p", f"idle_timeout_s:={IDLE_TIMEOUT_S}",
+                  "-p", "input_qos_depth:=100", "-p", "torch_threads:=1"]
+    nodes = [NodeProcess(installed(install, name, *parameters), env, work / f"{name}.log") for name in executables]
+    record = work / "updates.jsonl"
+    listener = NodeProcess(installed(install, "listen", "--record", str(record), "--output",
+                                     str(work / "final.json"), "--timeout", "180"), env, work / "listen.log")
+    processes = [*nodes, listener]
+    try:
+        with environment(env):
+            probe = Probe("graph_probe")
+            try:
+                wait_for_graph(probe, {"/camera/pose": "mapper", "/byenc/observations": "encoder",
+                                       "/byenc/votes": "association", "/byenc/associations": "listen"}, processes)
+            finally:
+                probe.close()
+        play_started_ns = time.time_ns()
+        play = NodeProcess(installed(install, "play", "--bag", str(scene / "new"), "--wait-subscribers", "30",
+                                     "--linger", "0.5"), env, work / "play.log")
+        processes.append(play)
+        assert play.wait(120) == 0, play.log()
+        play_ended_ns = time.time_ns()
+        assert listener.wait(60 + IDLE_TIMEOUT_S) == 0, listener.log() + "\n".join(n.log() for n in nodes)
+        late = NodeProcess(installed(install, "listen", "--output", str(work / "late.json"), "--timeout", "30"),
+                           env, work / "late.log")
+        processes.append(late)
+        assert late.wait(60) == 0, late.log()
+        for node in nodes:
+            assert node.interrupt() == 0, node.log()  # Ctrl-C shuts every node down cleanly
+    finally:
+        stop_all(processes)
+    records = [json.loads(line) for line in record.read_text().splitlines()]
+    logs = "\n".join(p.log() for p in (*nodes, play))
+    return LiveRun(records, logs, play_started_ns, play_ended_ns, json.loads((work / "late.json").read_text()))
+
+
+@pytest.fixture(scope="module", params=[("separate", ["mapper", "encoder", "association"]),
+                                        ("pipeline", ["pipeline"])], ids=lambda p: p[0])
+def live(request: pytest.FixtureRequest, install: Path, model: Path, scene: Path, offline: dict,
+         tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveRun]:
+    name, executables = request.param
+    yield run_live(install, model, scene, tmp_path_factory.mktemp(name), executables,
+                   offset=29 if name == "separate" else 41)
+
+
+def assignment(payload: dict) -> dict[int, int | None]:
+    return {item["new_id"]: item["reference_id"] for item in payload["objects"]}
+
+
+def test_running_updates_arrive_during_replay_with_growing_tallies(live: LiveRun):
+    running = [r for r in live.records if not r["payload"]["final"]]
+    during = [r for r in running if live.play_started_ns <= r["received_ns"] <= live.play_ended_ns]
+    assert len(during) >= 3, [r["received_ns"] for r in running]
+    totals = [sum(o["observations"] for o in r["payload"]["objects"]) for r in running]
+    votes = [sum(sum(o["votes"].values()) for o in r["payload"]["objects"]) for r in running]
+    assert totals == sorted(totals) and totals[-1] > totals[0]
+    assert votes == sorted(votes) and votes[-1] > votes[0]
+    frames = [r["payload"]["frames"] for r in running]
+    assert frames == sorted(frames)
+
+
+def test_final_assignment_equals_the_offline_evaluation(live: LiveRun, offline: dict):
+    final = live.records[-1]["payload"]
+    assert final["final"] and [r["payload"]["final"] for r in live.records].count(True) == 1
+    assert final["method"] == offline["method"]
+    assert final["frames"] == 50, live.logs  # every frame of the new trial went through the pipeline
+    assert final["stamp"] == offline["stamp"]
+    assert assignment(final) == assignment(offline)
+    assert {o["new_id"]: o["observations"] for o in final["objects"]} == \
+        {o["new_id"]: o["observations"] for o in offline["objects"]}
+    assert final["unmatched_reference_ids"] == offline["unmatched_reference_ids"]
+    assert len(final["objects"]) >= 3 and any(o["reference_id"] is not None for o in final["objects"])
+
+
+def test_a_subscriber_joining_after_the_final_message_receives_it(live: LiveRun):
+    assert live.late_final == live.records[-1]["payload"]

@@ -1,0 +1,142 @@
+"""The live nodes' pure helpers and rclpy message builders: throttling, frame checks, cloud layouts, markers,
+and the parameter file that lists every node parameter."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+from conftest import plane_frame
+from visualization_msgs.msg import Marker
+
+from byenc_ros.conversions import (
+    depth_from_image,
+    frame_from_messages,
+    instances_from_image,
+    rgb_from_image,
+    stamp_to_ns,
+    unpack_cloud,
+)
+from byenc_ros.live import (
+    WarningThrottle,
+    clouds_from_instances,
+    frame_problems,
+    instances_cloud,
+    observation_cloud,
+    observations_from_cloud,
+    problem_kind,
+)
+from byenc_ros.mapping import InstanceMap, MapConfig
+from byenc_ros.nodes import association_node, encoder_node, mapper_node
+from byenc_ros.resources import resource_path
+from byenc_ros.ros_messages import association_markers, cloud_message, frame_messages, image_message, message_class
+from byenc_ros.sync import FRAME_KEYS
+
+
+def test_throttle_holds_back_repeats_of_a_kind_and_counts_them():
+    throttle = WarningThrottle(period_s=5.0)
+    assert throttle.admit("frame 100: pose quaternion is not unit length (norm 2.0000)", 0.0) == 0
+    assert throttle.admit("frame 200: pose quaternion is not unit length (norm 1.5000)", 1.0) is None
+    assert throttle.admit("frame 300: image sizes differ: colour 64x48, depth 32x24", 1.5) == 0
+    assert throttle.admit("frame 400: pose quaternion is not unit length (norm 3.0000)", 2.0) is None
+    assert throttle.admit("frame 500: pose quaternion is not unit length (norm 2.0000)", 5.5) == 2
+    assert problem_kind("frame 12: norm 1.25e-3 at -4") == "frame #: norm # at #"
+
+
+def test_frame_problems_name_empty_masks_and_unusable_depth():
+    frame = plane_frame(0)
+    assert frame_problems(frame) == []
+    frame.depth_m[frame.instances > 0] = np.nan
+    assert "depth is invalid (NaN, inf or 0)" in frame_problems(frame)[0]
+    frame.instances[:] = 0
+    assert "instance mask is empty" in frame_problems(frame)[0]
+
+
+def test_observation_cloud_round_trip_gives_the_observations_back():
+    frame = plane_frame(3)
+    observations = InstanceMap(MapConfig(keep_observations=False)).integrate(frame)
+    message = cloud_message(*observation_cloud(observations, frame.T_world_cam), frame.stamp_ns, "camera")
+    assert message.header.frame_id == "camera" and stamp_to_ns(message.header.stamp) == frame.stamp_ns
+    assert {f.name for f in message.fields} == {"x", "y", "z", "rgb", "instance_id"}
+    xyz, rgb, ids = unpack_cloud(message)
+    # camera-frame points: the wall is 2 m in front of the camera
+    np.testing.assert_allclose(xyz[:, 2], 2.0, atol=1e-5)
+    new_ids, points = observations_from_cloud(xyz, rgb, ids)
+    assert new_ids == [o.instance_id for o in observations] == [7, 300]
+    for observation, received in zip(observations, points, strict=True):
+        assert received.dtype == np.float32
+        np.testing.assert_allclose(received[:, :3], observation.points[:, :3], atol=2e-6)
+        np.testing.assert_array_equal(received[:, 3:], observation.points[:, 3:])
+    assert observations_from_cloud(*unpack_cloud(cloud_message(*observation_cloud([], np.eye(4)), 0, "c"))) == ([], [])
+
+
+def test_instance_map_cloud_round_trip():
+    instance_map = InstanceMap(MapConfig(keep_observations=False))
+    for index in range(3):
+        instance_map.integrate(plane_frame(index))
+    clouds = instance_map.instance_clouds()
+    received = clouds_from_instances(*unpack_cloud(cloud_message(*instances_cloud(clouds), 0, "map")))
+    assert sorted(received) == sorted(clouds) == [7, 300]
+    for instance_id, cloud in clouds.items():
+        np.testing.assert_array_equal(received[instance_id][:, :3], cloud[:, :3])
+        np.testing.assert_allclose(received[instance_id][:, 3:], cloud[:, 3:], atol=0.5 / 255 + 1e-7)
+
+
+def test_frame_messages_convert_back_to_the_frame():
+    frame = plane_frame(2)
+    messages = frame_messages(frame, "camera", "map")
+    converted = frame_from_messages(*(messages[key] for key in FRAME_KEYS))
+    np.testing.assert_array_equal(converted.rgb, frame.rgb)
+    np.testing.assert_allclose(converted.depth_m, frame.depth_m, atol=5e-4)
+    np.testing.assert_array_equal(converted.instances, frame.instances)
+    np.testing.assert_allclose(converted.T_world_cam, frame.T_world_cam, atol=1e-9)
+    np.testing.assert_array_equal(converted.K, frame.K)
+    assert messages["pose"].header.frame_id == "map" and messages["color"].header.frame_id == "camera"
+
+
+@pytest.mark.parametrize("encoding, pixels", [
+    ("bgr8", np.arange(24, dtype=np.uint8).reshape(2, 4, 3)),
+    ("32FC1", np.array([[1.5, np.nan], [0.0, 2.0]], np.float32)),
+    ("32SC1", np.array([[5, -1], [0, 70000]], np.int32)),
+])
+def test_image_message_round_trips_each_kind(encoding: str, pixels: np.ndarray):
+    message = image_message(pixels, encoding, 7, "camera")
+    if encoding == "bgr8":
+        np.testing.assert_array_equal(rgb_from_image(message), pixels[:, :, ::-1])
+    elif encoding == "32FC1":
+        np.testing.assert_array_equal(depth_from_image(message), np.nan_to_num(pixels, nan=0.0))
+    else:
+        np.testing.assert_array_equal(instances_from_image(message), np.maximum(pixels, 0))
+
+
+def test_markers_label_each_new_object_and_link_it_to_its_reference():
+    payload = {"stamp": {"sec": 3, "nanosec": 5}, "objects": [
+        {"new_id": 4, "reference_id": 9, "score": 0.75},
+        {"new_id": 5, "reference_id": None, "score": 0.0},
+        {"new_id": 6, "reference_id": 9, "score": 0.5},  # no centroid yet: nothing to draw
+    ]}
+    markers = association_markers(payload, {4: np.array([1.0, 2.0, 0.5]), 5: np.zeros(3)},
+                                  {9: np.array([-1.0, 0.0, 0.3])}, "map").markers
+    assert markers[0].action == Marker.DELETEALL
+    labels = {m.id: m for m in markers if m.ns == "labels"}
+    links = {m.id: m for m in markers if m.ns == "links"}
+    assert sorted(labels) == [4, 5] and sorted(links) == [4]
+    assert labels[4].text.startswith("4 -> 9") and labels[5].text.startswith("5 -> ?")
+    assert [(p.x, p.y, p.z) for p in links[4].points] == [(1.0, 2.0, 0.5), (-1.0, 0.0, 0.3)]
+    assert all(m.header.frame_id == "map" for m in markers)
+
+
+def test_message_class_resolves_bag_type_names():
+    assert message_class("sensor_msgs/msg/Image").__name__ == "Image"
+    assert message_class("geometry_msgs/msg/PoseStamped").__name__ == "PoseStamped"
+
+
+def test_params_file_lists_every_node_parameter_with_its_default():
+    config = yaml.safe_load(resource_path("config", "byenc.yaml").read_text())
+    for name, table in (("mapper", mapper_node.PARAMETERS), ("encoder", encoder_node.PARAMETERS),
+                        ("association", association_node.PARAMETERS)):
+        values = config[f"/**/{name}"]["ros__parameters"]
+        assert set(values) == set(table), name
+        for parameter, (default, description) in table.items():
+            assert values[parameter] == default and type(values[parameter]) is type(default), parameter
+            assert description
