@@ -9,18 +9,19 @@ from __future__ import annotations
 
 import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
 from torch import nn
 
-from byenc_ros.encoders import ARCHITECTURES, ProjectionHead, build_encoder
+from byenc_ros.encoders import ProjectionHead, build_encoder
 from byenc_ros.preprocess import preprocess_batch
 
 CHECKPOINT_FORMAT = "byenc_ros/encoder-checkpoint/1"
+ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
 
 class CheckpointError(RuntimeError):
@@ -29,7 +30,11 @@ class CheckpointError(RuntimeError):
 
 def resolve_device(device: str) -> torch.device:
     """'auto' -> CUDA when available, else CPU; any other string is passed to torch.device."""
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else torch.device(device)
+    return (
+        torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        if device == "auto"
+        else torch.device(device)
+    )
 
 
 def _plain_state(module: nn.Module) -> dict[str, torch.Tensor]:
@@ -57,65 +62,66 @@ class EncoderCheckpoint:
 
     @classmethod
     def from_modules(
-        cls, arch: str, arch_kwargs: Mapping[str, Any], encoder: nn.Module, head: nn.Module, **fields: Any
+        cls, arch: str, arch_kwargs: Mapping[str, Any], encoder: nn.Module, head: nn.Module, **values: Any
     ) -> EncoderCheckpoint:
         """Snapshot of live modules (weights copied to CPU)."""
-        return cls(arch, dict(arch_kwargs), _plain_state(encoder), _plain_state(head), **fields)
+        return cls(arch, dict(arch_kwargs), _plain_state(encoder), _plain_state(head), **values)
 
     def save(self, path: str | Path) -> None:
         """Write atomically (temporary file, then rename), so an interrupted save leaves the old file."""
         path = Path(path)
-        payload = {"format": CHECKPOINT_FORMAT, **self.__dict__}
+        payload = {"format": CHECKPOINT_FORMAT, **{f.name: getattr(self, f.name) for f in fields(self)}}
         temporary = path.with_name(path.name + ".tmp")
         torch.save(payload, temporary)
         os.replace(temporary, path)
 
     @classmethod
     def load(cls, path: str | Path, expected_arch: str | None = None) -> EncoderCheckpoint:
-        """Read and validate a checkpoint; raises CheckpointError."""
+        """Read and validate a checkpoint (weights included); raises CheckpointError."""
         path = Path(path)
         if not path.is_file():
             raise CheckpointError(f"{path}: checkpoint file not found")
         try:
             payload = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as error:
-            raise CheckpointError(f"{path}: not a readable checkpoint (truncated or corrupt?): {error}") from error
-        if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-            found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
-            raise CheckpointError(f"{path}: not a byenc_ros encoder checkpoint (format {found!r}, "
-                                  f"expected {CHECKPOINT_FORMAT!r})")
-        names = [name for name in cls.__dataclass_fields__ if name != "train_config"]
-        missing = [name for name in names if name not in payload]
+            raise CheckpointError(
+                f"{path}: not a readable checkpoint (truncated or corrupt?): {error}"
+            ) from error
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        if found != CHECKPOINT_FORMAT:
+            raise CheckpointError(
+                f"{path}: not a byenc_ros encoder checkpoint "
+                f"(format {found!r}, expected {CHECKPOINT_FORMAT!r})"
+            )
+        missing = [f.name for f in fields(cls) if f.name not in payload]
         if missing:
             raise CheckpointError(f"{path}: checkpoint lacks the fields {missing}")
-        checkpoint = cls(**{name: payload[name] for name in [*names, "train_config"] if name in payload})
-        if checkpoint.arch not in ARCHITECTURES:
-            raise CheckpointError(f"{path}: unknown architecture {checkpoint.arch!r}")
+        checkpoint = cls(**{f.name: payload[f.name] for f in fields(cls)})
         if expected_arch is not None and checkpoint.arch != expected_arch:
-            raise CheckpointError(f"{path}: holds a {checkpoint.arch} encoder, expected {expected_arch}")
-        checkpoint.path = path
-        checkpoint.build_encoder()
+            raise CheckpointError(f"{path}: holds a {checkpoint.arch!r} encoder, expected {expected_arch!r}")
+        try:
+            checkpoint.build_head()
+        except (CheckpointError, ValueError, TypeError) as error:
+            raise CheckpointError(f"{path}: {error}") from error
         return checkpoint
-
-    path: Path | None = field(default=None, repr=False, compare=False)
 
     def build_encoder(self) -> nn.Module:
         """The encoder with the stored weights; CheckpointError when they do not fit the architecture."""
-        return self._load_into(build_encoder(self.arch, **self.arch_kwargs), self.encoder_state, self.arch)
+        return _load_weights(build_encoder(self.arch, **self.arch_kwargs), self.encoder_state, self.arch)
 
     def build_head(self) -> ProjectionHead:
-        """The projection head with the stored weights."""
+        """The projection head (on the stored encoder) with the stored weights."""
         head = ProjectionHead(in_dim=self.build_encoder().embed_dim)
-        return self._load_into(head, self.head_state, "projection head")
+        return _load_weights(head, self.head_state, "projection head")
 
-    def _load_into(self, module: nn.Module, state: dict[str, torch.Tensor], what: str) -> Any:
-        try:
-            module.load_state_dict(state, strict=True)
-        except RuntimeError as error:
-            summary = " ".join(str(error).split())[:400]
-            raise CheckpointError(f"{self.path or '<checkpoint>'}: weights do not match the {what} "
-                                  f"architecture: {summary}") from error
-        return module
+
+def _load_weights(module: ModuleT, state: dict[str, torch.Tensor], what: str) -> ModuleT:
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as error:
+        summary = " ".join(str(error).split())[:400]
+        raise CheckpointError(f"weights do not match the {what} architecture: {summary}") from error
+    return module
 
 
 class EmbeddingModel:
@@ -141,7 +147,11 @@ class EmbeddingModel:
     ) -> EmbeddingModel:
         checkpoint = EncoderCheckpoint.load(checkpoint_path, expected_arch)
         return cls(
-            checkpoint.build_encoder(), checkpoint.num_points, checkpoint.voxel_size, checkpoint.l2_normalize, device
+            checkpoint.build_encoder(),
+            checkpoint.num_points,
+            checkpoint.voxel_size,
+            checkpoint.l2_normalize,
+            device,
         )
 
     def embed(self, points_list: Sequence[np.ndarray], batch_size: int = 64) -> np.ndarray:
@@ -149,7 +159,9 @@ class EmbeddingModel:
         chunks = [np.zeros((0, self.embed_dim), dtype=np.float32)]
         with torch.inference_mode():
             for start in range(0, len(points_list), batch_size):
-                batch = preprocess_batch(points_list[start : start + batch_size], self.num_points, self.voxel_size)
+                batch = preprocess_batch(
+                    points_list[start : start + batch_size], self.num_points, self.voxel_size
+                )
                 embeddings = self.encoder(torch.from_numpy(batch).to(self.device))
                 if self.l2_normalize:
                     embeddings = nn.functional.normalize(embeddings, dim=1)

@@ -14,15 +14,19 @@ from torch import nn
 
 
 class PointwiseMLP(nn.Module):
-    """Shared per-point Linear + BatchNorm + ReLU layers on (B, N, C) tensors."""
+    """Shared per-point Linear + BatchNorm + ReLU layers on (B, N, C) tensors.
 
-    def __init__(self, in_dim: int, widths: Sequence[int]) -> None:
+    last_relu=False leaves the final ReLU to the caller: ReLU commutes with max-pooling, so applying it
+    after the pool gives the same result on a tensor N times smaller.
+    """
+
+    def __init__(self, in_dim: int, widths: Sequence[int], last_relu: bool = True) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         for width in widths:
             layers += [nn.Linear(in_dim, width, bias=False), nn.BatchNorm1d(width), nn.ReLU(inplace=True)]
             in_dim = width
-        self.layers = nn.Sequential(*layers)
+        self.layers = nn.Sequential(*(layers if last_relu else layers[:-1]))
         self.out_dim = in_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -41,7 +45,7 @@ class PointNet(nn.Module):
         embed_dim: int = 128,
     ) -> None:
         super().__init__()
-        self.point_mlp = PointwiseMLP(in_dim, point_widths)
+        self.point_mlp = PointwiseMLP(in_dim, point_widths, last_relu=False)
         layers: list[nn.Module] = []
         width = self.point_mlp.out_dim
         for out in global_widths:
@@ -52,7 +56,7 @@ class PointNet(nn.Module):
         self.embed_dim = embed_dim
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.global_mlp(self.point_mlp(points).amax(dim=1))
+        return self.global_mlp(torch.relu(self.point_mlp(points).max(dim=1).values))
 
 
 def knn_indices(features: torch.Tensor, k: int) -> torch.Tensor:
@@ -66,7 +70,7 @@ class EdgeConv(nn.Module):
     """Dynamic EdgeConv: max over the k feature-space neighbours j of ReLU(BN(Θ (x_j - x_i) + Φ x_i)).
 
     The edge linear map is split as (Φ - Θ) x_i + Θ x_j, so it runs per point and only the sum is
-    formed per edge.
+    formed per edge; the ReLU is applied after the max over neighbours (they commute).
     """
 
     def __init__(self, in_dim: int, out_dim: int, k: int = 10) -> None:
@@ -81,10 +85,12 @@ class EdgeConv(nn.Module):
         batch, count, _ = x.shape
         k = min(self.k, count)
         idx = knn_indices(x, k) + torch.arange(batch, device=x.device).view(batch, 1, 1) * count
-        neighbors = self.neighbor(x).reshape(batch * count, self.out_dim)[idx.reshape(-1)]
+        # embedding() is a row gather whose backward measured 2-3x faster than advanced indexing's
+        table = self.neighbor(x).reshape(batch * count, self.out_dim)
+        neighbors = nn.functional.embedding(idx.reshape(-1), table)
         edges = neighbors.view(batch, count, k, self.out_dim) + self.center(x).unsqueeze(2)
-        edges = torch.relu(self.norm(edges.reshape(-1, self.out_dim)))
-        return edges.view(batch, count, k, self.out_dim).amax(dim=2)
+        edges = self.norm(edges.reshape(-1, self.out_dim)).view(batch, count, k, self.out_dim)
+        return torch.relu(edges.max(dim=2).values)
 
 
 class DGCNN(nn.Module):
@@ -102,7 +108,7 @@ class DGCNN(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         first = self.edge1(self.input_mlp(points))
         second = self.edge2(self.middle_mlp(first))
-        return self.out(torch.cat([first, second], dim=-1)).amax(dim=1)
+        return self.out(torch.cat([first, second], dim=-1)).max(dim=1).values
 
 
 class ProjectionHead(nn.Module):

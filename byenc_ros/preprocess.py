@@ -66,13 +66,22 @@ def _axis_rotations(angles: torch.Tensor, axis: int) -> torch.Tensor:
 
 
 def augment(
-    points: torch.Tensor, rng: torch.Generator, jitter_max: float = 0.03, rot_max_deg: float = 30.0
+    points: torch.Tensor,
+    rng: torch.Generator,
+    jitter_max: float = 0.03,
+    rot_max_deg: float = 30.0,
+    brightness_max: float = 0.0,
+    channel_gain_max: float = 0.0,
 ) -> torch.Tensor:
-    """Random jitter then rotations about X, Y and Z of a (B, N, 6) batch; RGB is left unchanged.
+    """Random jitter, rotations about X, Y and Z, then colour gains, of a (B, N, 6) batch.
 
-    Each coordinate moves by U(-jitter_max, jitter_max) metres; each cloud is then rotated about X, Y
-    and Z in turn by angles of magnitude up to rot_max_deg, each drawn U(-rot_max_deg, rot_max_deg).
-    `rng` must live on the batch's device. Batched torch is ~20x faster than a per-cloud numpy loop.
+    Paper augmentation: each coordinate moves by U(-jitter_max, jitter_max) metres; each cloud is then
+    rotated about X, Y and Z in turn by angles of magnitude up to rot_max_deg, each drawn
+    U(-rot_max_deg, rot_max_deg). Added here (0 = off): each cloud's RGB is multiplied by a brightness
+    factor U(1 - brightness_max, 1 + brightness_max) and per-channel gains U(1 - channel_gain_max,
+    1 + channel_gain_max) (exposure / white-balance / light-colour changes between trials), then clipped
+    to [0, 1]. `rng` must live on the batch's device. Batched torch measured ~4x faster than a
+    per-cloud numpy loop (3 vs 13 ms for 128 x 256 points), both small next to a training step.
     """
     batch, count, _ = points.shape
     opts = {"generator": rng, "device": points.device, "dtype": points.dtype}
@@ -82,4 +91,9 @@ def augment(
     for axis in range(3):
         angles = (torch.rand(batch, **opts) * 2.0 - 1.0) * max_rad
         rotation = _axis_rotations(angles, axis) @ rotation
-    return torch.cat([xyz @ rotation.transpose(1, 2), points[..., 3:]], dim=-1)
+    rgb = points[..., 3:]
+    if brightness_max > 0.0 or channel_gain_max > 0.0:
+        brightness = 1.0 + (torch.rand(batch, 1, 1, **opts) * 2.0 - 1.0) * brightness_max
+        gains = 1.0 + (torch.rand(batch, 1, 3, **opts) * 2.0 - 1.0) * channel_gain_max
+        rgb = (rgb * brightness * gains).clamp(0.0, 1.0)
+    return torch.cat([xyz @ rotation.transpose(1, 2), rgb], dim=-1)

@@ -26,9 +26,15 @@ class ShapeObject:
     top_color: tuple[float, float, float]
 
 
-def random_objects(count: int, rng: np.random.Generator, near_duplicates: int = 0) -> list[ShapeObject]:
-    """`count` random objects; the last `near_duplicates` copy one of the others with sizes within
-    +-10 % and colours within +-0.08."""
+def random_objects(
+    count: int,
+    rng: np.random.Generator,
+    near_duplicates: int = 0,
+    size_spread: float = 0.1,
+    color_spread: float = 0.08,
+) -> list[ShapeObject]:
+    """`count` random objects; the last `near_duplicates` copy one of the others with sizes scaled
+    within +-size_spread and colours moved within +-color_spread."""
     if not 0 <= near_duplicates < count:
         raise ValueError(f"near_duplicates must be in [0, {count}), got {near_duplicates}")
     objects: list[ShapeObject] = []
@@ -44,7 +50,7 @@ def random_objects(count: int, rng: np.random.Generator, near_duplicates: int = 
         objects.append(ShapeObject(shape, dims, _color(rng.random(3)), _color(rng.random(3))))
     for _ in range(near_duplicates):
         base = objects[int(rng.integers(0, count - near_duplicates))]
-        scale = rng.uniform(0.9, 1.1, 3)
+        scale = rng.uniform(1.0 - size_spread, 1.0 + size_spread, 3)
         if base.shape == "cylinder":
             scale[1] = scale[0]
         elif base.shape == "sphere":
@@ -54,8 +60,8 @@ def random_objects(count: int, rng: np.random.Generator, near_duplicates: int = 
             ShapeObject(
                 base.shape,
                 dims,
-                _color(np.asarray(base.color) + rng.uniform(-0.08, 0.08, 3)),
-                _color(np.asarray(base.top_color) + rng.uniform(-0.08, 0.08, 3)),
+                _color(np.asarray(base.color) + rng.uniform(-color_spread, color_spread, 3)),
+                _color(np.asarray(base.top_color) + rng.uniform(-color_spread, color_spread, 3)),
             )
         )
     return objects
@@ -96,9 +102,16 @@ def _surface_samples(obj: ShapeObject, count: int, rng: np.random.Generator) -> 
 
 
 def partial_view(
-    obj: ShapeObject, rng: np.random.Generator, num_points: int, depth_noise_m: float = 0.002
+    obj: ShapeObject,
+    rng: np.random.Generator,
+    num_points: int,
+    depth_noise_m: float = 0.002,
+    brightness_range: tuple[float, float] = (0.85, 1.15),
 ) -> np.ndarray:
-    """One camera-frame partial observation with about `num_points` points -> (n, 6) float32."""
+    """One camera-frame partial observation with about `num_points` points -> (n, 6) float32.
+
+    Colours get a per-view brightness factor drawn from brightness_range (lighting / exposure changes)
+    and per-point noise."""
     distance = rng.uniform(0.8, 2.0)
     azimuth, elevation = rng.uniform(0.0, 2 * np.pi), np.radians(rng.uniform(10.0, 60.0))
     camera = distance * np.array(
@@ -108,7 +121,8 @@ def partial_view(
     visible = ((camera - points) * normals).sum(axis=1) > 0
     points = points[visible][:num_points]
     top = points[:, 2] > 0.35 * obj.dims[2] if obj.shape != "sphere" else points[:, 2] > 0.5 * obj.dims[2]
-    colors = np.where(top[:, None], obj.top_color, obj.color) + rng.normal(0.0, 0.02, (len(points), 3))
+    colors = np.where(top[:, None], obj.top_color, obj.color) * rng.uniform(*brightness_range)
+    colors += rng.normal(0.0, 0.02, (len(points), 3))
     forward = -camera / distance
     right = np.cross(forward, [0.0, 0.0, 1.0])
     right /= np.linalg.norm(right)
@@ -126,10 +140,13 @@ def make_scene(
     seed: int,
     points_range: tuple[int, int] = (2000, 8000),
     near_duplicates: int = 0,
+    size_spread: float = 0.1,
+    color_spread: float = 0.08,
 ) -> tuple[list[ShapeObject], list[np.ndarray], np.ndarray]:
-    """Objects and `views_per_object` partial views of each -> (objects, points_list, labels)."""
+    """Objects (see `random_objects`) and `views_per_object` partial views of each
+    -> (objects, points_list, labels)."""
     rng = np.random.default_rng(seed)
-    objects = random_objects(num_objects, rng, near_duplicates)
+    objects = random_objects(num_objects, rng, near_duplicates, size_spread, color_spread)
     return (objects, *views_of(objects, views_per_object, rng, points_range))
 
 

@@ -1,0 +1,80 @@
+#!/usr/bin/env python3
+"""Encoder inference speed: ms per observation including preprocessing, batch 1 and 32.
+
+Inputs are synthetic partial views of 2000-8000 points (what a 640x480 instance mask gives) run
+through `EmbeddingModel.embed` (voxel 1 cm + farthest point sampling, then an eval-mode forward).
+The paper reports 11.3 ms/sample at batch 32 on a desktop GPU. Example:
+
+    .venv/bin/python scripts/benchmark_encoder.py --num-points 256 1024
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
+from byenc_ros.encoders import build_encoder  # noqa: E402
+from byenc_ros.preprocess import preprocess_batch  # noqa: E402
+from byenc_ros.synthetic_shapes import make_scene  # noqa: E402
+
+
+def time_per_sample(function, clouds: list[np.ndarray], batch: int, repeats: int) -> float:
+    """Median over repeats of ms per sample of function(clouds[:batch]) after one warm-up call."""
+    function(clouds[:batch])
+    times = []
+    for r in range(repeats):
+        chunk = [clouds[(r * batch + i) % len(clouds)] for i in range(batch)]
+        started = time.perf_counter()
+        function(chunk)
+        times.append((time.perf_counter() - started) * 1000.0 / batch)
+    return float(np.median(times))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--archs", nargs="+", default=["pointnet", "dgcnn"])
+    parser.add_argument("--num-points", type=int, nargs="+", default=[256, 1024])
+    parser.add_argument("--batches", type=int, nargs="+", default=[1, 32])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
+    parser.add_argument("--device", default="cpu")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    _, clouds, _ = make_scene(20, 8, seed=0, points_range=(2000, 8000))
+    sizes = [len(c) for c in clouds]
+    print(
+        f"{len(clouds)} clouds of {min(sizes)}-{max(sizes)} points (mean {np.mean(sizes):.0f}); "
+        f"device {args.device}, {args.threads} threads, load {os.getloadavg()[0]:.2f}"
+    )
+    print(f"{'arch':<9} {'points':>6} {'batch':>5} {'preprocess':>11} {'forward':>9} {'total ms/sample':>16}")
+    for arch in args.archs:
+        for num_points in args.num_points:
+            model = EmbeddingModel(build_encoder(arch), num_points, 0.01, True, args.device)
+            for batch in args.batches:
+                total = time_per_sample(
+                    lambda c, b=batch, f=model.embed: f(c, batch_size=b), clouds, batch, args.repeats
+                )
+                prep = time_per_sample(
+                    lambda c, n=num_points: preprocess_batch(c, n), clouds, batch, args.repeats
+                )
+                print(
+                    f"{arch:<9} {num_points:>6} {batch:>5} {prep:>11.2f} {total - prep:>9.2f} {total:>16.2f}"
+                )
+    print(f"load after: {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,140 @@
+#!/usr/bin/env python3
+"""Training wall time and association quality of a training config on one scene.
+
+Scene: a simulated scene directory (`simulate --out DIR`: DIR/reference, DIR/new, DIR/gt.json) whose
+trials are mapped into observations, or (no --scene) synthetic partial views of random shapes, a new
+trial being fresh views of the same objects. Trains on the reference observations with
+`train_encoder`, embeds both trials with the kept checkpoint and reports, with raw and L2-normalised
+embeddings: k-NN (k = 10) vote accuracy per new observation, and association success (Hungarian on
+the per-object vote shares, as BYE does). Example:
+
+    .venv/bin/python scripts/benchmark_training.py --scene /tmp/scene7 --set temperature=0.2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+from scipy.optimize import linear_sum_assignment
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from byenc_ros.bag_io import TrialReader  # noqa: E402
+from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
+from byenc_ros.mapping import InstanceMap  # noqa: E402
+from byenc_ros.synthetic_shapes import make_scene, views_of  # noqa: E402
+from byenc_ros.training import TrainConfig, train_encoder  # noqa: E402
+
+
+def simulated_scene(scene: Path) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray]:
+    """Reference clouds + ids, new clouds + the gt reference id of each (-1: none)."""
+    trials = {}
+    for trial in ("reference", "new"):
+        observations = InstanceMap().integrate_all(TrialReader(scene / trial)).observations
+        trials[trial] = ([o.points for o in observations], np.array([o.instance_id for o in observations]))
+    gt = json.loads((scene / "gt.json").read_text())
+    new_to_reference = {
+        o["new_id"]: o["reference_id"] for o in gt["objects"] if o["reference_id"] is not None
+    }
+    new_ids = trials["new"][1]
+    truth = np.array([new_to_reference.get(int(i), -1) for i in new_ids])
+    return *trials["reference"], trials["new"][0], np.stack([new_ids, truth], axis=1)
+
+
+def synthetic_scene(
+    args: argparse.Namespace,
+) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray]:
+    objects, points, labels = make_scene(
+        args.objects, args.views, args.seed, near_duplicates=args.near_duplicates
+    )
+    queries, query_ids = views_of(objects, args.query_views, np.random.default_rng(args.seed + 1000))
+    return points, labels, queries, np.stack([query_ids, query_ids], axis=1)
+
+
+def association_scores(
+    bank: np.ndarray, bank_ids: np.ndarray, queries: np.ndarray, query_truth: np.ndarray, k: int = 10
+) -> tuple[float, float]:
+    """(per-observation k-NN vote accuracy, Hungarian success over the new objects with a gt match)."""
+    ids = np.unique(bank_ids)
+    distances = (queries**2).sum(1)[:, None] - 2 * queries @ bank.T + (bank**2).sum(1)[None, :]
+    neighbours = bank_ids[np.argpartition(distances, k, axis=1)[:, :k]]
+    votes = (neighbours[:, :, None] == ids[None, None, :]).sum(axis=1)
+    new_ids, truth = query_truth[:, 0], query_truth[:, 1]
+    matched = truth >= 0
+    per_observation = float((ids[votes.argmax(axis=1)] == truth)[matched].mean())
+    objects = np.unique(new_ids)
+    tally = np.stack([votes[new_ids == o].sum(axis=0) for o in objects]).astype(np.float64)
+    rows, cols = linear_sum_assignment(-tally / tally.sum(axis=1, keepdims=True))
+    assigned = dict(zip(objects[rows], ids[cols], strict=True))
+    expected = {int(o): int(truth[new_ids == o][0]) for o in objects if truth[new_ids == o][0] >= 0}
+    success = float(np.mean([assigned.get(o) == r for o, r in expected.items()]))
+    return per_observation, success
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--config", type=Path, help="training YAML (default: TrainConfig defaults)")
+    parser.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key"
+    )
+    parser.add_argument("--scene", type=Path, help="simulated scene directory (default: synthetic shapes)")
+    parser.add_argument("--objects", type=int, default=30, help="synthetic: objects")
+    parser.add_argument("--views", type=int, default=100, help="synthetic: reference views per object")
+    parser.add_argument("--near-duplicates", type=int, default=8, help="synthetic: near-duplicate objects")
+    parser.add_argument("--query-views", type=int, default=20, help="synthetic: new-trial views per object")
+    parser.add_argument("--seed", type=int, default=0, help="synthetic: scene seed")
+    parser.add_argument("--out", type=Path, help="keep the training outputs here")
+    args = parser.parse_args(argv)
+
+    values = yaml.safe_load(args.config.read_text()) if args.config else {}
+    for item in args.set:
+        key, _, text = item.partition("=")
+        values[key] = yaml.safe_load(text)
+    config = TrainConfig.from_dict({**values, "progress": values.get("progress", False)})
+
+    started = time.perf_counter()
+    points, labels, queries, query_truth = (
+        simulated_scene(args.scene) if args.scene else synthetic_scene(args)
+    )
+    scene_s = time.perf_counter() - started
+    load_before = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as scratch:
+        result = train_encoder(points, labels, config, args.out or Path(scratch))
+        model = EmbeddingModel.load(result.checkpoint_path)
+    model.l2_normalize = False
+    started = time.perf_counter()
+    bank = model.embed(points)
+    bank_s = time.perf_counter() - started
+    query_embeddings = model.embed(queries)
+    scores = []
+    for name, normalise in (("raw", False), ("l2", True)):
+        b, q = (
+            e / np.linalg.norm(e, axis=1, keepdims=True) if normalise else e for e in (bank, query_embeddings)
+        )
+        per_observation, success = association_scores(b, labels, q, query_truth)
+        scores.append(f"{name}: obs_acc={per_observation:.3f} success={success:.3f}")
+    print(
+        f"scene={args.scene or f'synthetic seed {args.seed}'} ({scene_s:.0f} s) reference_obs={len(points)} "
+        f"ids={len(np.unique(labels))} new_obs={len(queries)} overrides={values}\n"
+        f"train_s={result.elapsed_s:.1f} (preprocess {result.preprocess_s:.1f}) "
+        f"iterations={result.iterations} "
+        f"best_it={result.best_iteration} best_val={result.best_val_loss:.4f} bank_embed_s={bank_s:.1f} "
+        f"threads={config.num_threads or len(os.sched_getaffinity(0))} "
+        f"load1={load_before:.2f}->{os.getloadavg()[0]:.2f}\n" + "  ".join(scores),
+        flush=True,
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
