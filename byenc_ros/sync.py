@@ -38,8 +38,9 @@ class FrameSynchronizer:
         """Add one message; returns the sets it completed and any problems (out of order, duplicate)."""
         result = SyncResult()
         stamps, messages = self._stamps[key], self._messages[key]
-        if self._last_emitted_ns is not None and stamp_ns <= self._last_emitted_ns - self.slop_ns:
-            result.problems.append(f"{key}: out-of-order stamp {stamp_ns} (older than the last frame), dropped")
+        if self._last_emitted_ns is not None and stamp_ns <= self._last_emitted_ns:
+            problem = "duplicate stamp" if stamp_ns == self._last_emitted_ns else "out-of-order stamp"
+            result.problems.append(f"{key}: {problem} {stamp_ns} (not newer than the last frame), dropped")
             self.dropped += 1
             return result
         position = bisect.bisect_left(stamps, stamp_ns)

@@ -62,3 +62,11 @@ def test_queue_limit_bounds_memory():
     for n in range(10):
         sync.push("color", n * 100 * MS, n)
     assert sync.pending()["color"] == 3
+
+
+def test_a_repeated_complete_frame_is_a_duplicate():
+    sync = FrameSynchronizer(slop_ns=10 * MS)
+    assert len(push_frame(sync, 200 * MS)) == 1
+    problems = [p for key in FRAME_KEYS for p in sync.push(key, 200 * MS, key).problems]
+    assert len(problems) == 5 and all("duplicate stamp" in p for p in problems)
+    assert sync.pending() == dict.fromkeys(FRAME_KEYS, 0)

@@ -86,10 +86,6 @@ class MapperNode(Node):
 
     def _process(self, matched: dict[str, Any]) -> None:
         stamp_ns = stamp_to_ns(matched["color"].header.stamp)
-        if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
-            self.problems.warn(f"frame {stamp_ns}: duplicate stamp (frames up to {self._last_stamp_ns} are "
-                               "mapped already), skipped")
-            return
         try:
             frame = frame_from_messages(*(matched[key] for key in FRAME_KEYS))
         except ConversionError as error:
