@@ -60,10 +60,15 @@ class PointNet(nn.Module):
 
 
 def knn_indices(features: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, N, C) -> (B, N, k) indices of each point's k nearest points in feature space (itself included)."""
-    squared = (features * features).sum(dim=-1)
-    distances = squared.unsqueeze(2) - 2.0 * features @ features.transpose(1, 2) + squared.unsqueeze(1)
-    return distances.topk(k, dim=-1, largest=False).indices
+    """(B, N, C) -> (B, N, k) indices of each point's k nearest points in feature space (itself included).
+
+    Ranks |x_j|^2 - 2 x_i.x_j (the squared distance less the |x_i|^2 that is constant per row); no
+    gradient flows through the neighbour choice.
+    """
+    with torch.no_grad():
+        squared = (features * features).sum(dim=-1)
+        scores = squared.unsqueeze(1) - 2.0 * features @ features.transpose(1, 2)
+        return scores.topk(k, dim=-1, largest=False).indices
 
 
 class EdgeConv(nn.Module):

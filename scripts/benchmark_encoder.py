@@ -28,14 +28,14 @@ from byenc_ros.synthetic_shapes import make_scene  # noqa: E402
 
 
 def time_per_sample(function, clouds: list[np.ndarray], batch: int, repeats: int) -> float:
-    """Median over repeats of ms per sample of function(clouds[:batch]) after one warm-up call."""
+    """Median over repeats of the ms per cloud of running function on all clouds, `batch` at a time."""
     function(clouds[:batch])
     times = []
-    for r in range(repeats):
-        chunk = [clouds[(r * batch + i) % len(clouds)] for i in range(batch)]
+    for _ in range(repeats):
         started = time.perf_counter()
-        function(chunk)
-        times.append((time.perf_counter() - started) * 1000.0 / batch)
+        for first in range(0, len(clouds), batch):
+            function(clouds[first : first + batch])
+        times.append((time.perf_counter() - started) * 1000.0 / len(clouds))
     return float(np.median(times))
 
 
@@ -46,13 +46,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--archs", nargs="+", default=["pointnet", "dgcnn"])
     parser.add_argument("--num-points", type=int, nargs="+", default=[256, 1024])
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 32])
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=3, help="passes over the 64 clouds")
     parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     parser.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    _, clouds, _ = make_scene(20, 8, seed=0, points_range=(2000, 8000))
+    _, clouds, _ = make_scene(16, 4, seed=0, points_range=(2000, 8000))
     sizes = [len(c) for c in clouds]
     print(
         f"{len(clouds)} clouds of {min(sizes)}-{max(sizes)} points (mean {np.mean(sizes):.0f}); "
