@@ -9,7 +9,7 @@ from __future__ import annotations
 import json
 from collections import defaultdict
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -41,7 +41,7 @@ def associate_trial(
 ) -> TrialAssociation:
     """Vote every observation of the new trial, frame by frame."""
     result = TrialAssociation(AssociationState(model.bank.reference_ids),
-                              InstanceMap(MapConfig(**{**map_config.__dict__, "keep_observations": False})))
+                              InstanceMap(replace(map_config, keep_observations=False)))
     for frame in frames:
         observations = result.instance_map.integrate(frame)
         neighbour_ids, _ = model.neighbours([o.points for o in observations], k)

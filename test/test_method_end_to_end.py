@@ -61,7 +61,7 @@ def test_evaluate_associates_far_above_chance_and_writes_a_valid_payload(scene: 
     jsonschema.validate(payload, load_schema("associations"))
     assert payload["final"] is True and payload["method"] == "bye"
     gt = json.loads((scene / "gt.json").read_text())
-    chance = 1.0 / len(model_dir_reference_ids(model_dir))
+    chance = 1.0 / len(SceneModel.load(model_dir, device="cpu").bank.reference_ids)
     rates = {name: r["correct"] / r["total"] for name, r in json.loads(report.read_text()).items()}
     assert rates["PointNet bye"] >= max(0.6, 5 * chance), rates
     matched = {o["new_id"]: o["reference_id"] for o in payload["objects"]}
@@ -69,10 +69,6 @@ def test_evaluate_associates_far_above_chance_and_writes_a_valid_payload(scene: 
     assert correct / len(gt["objects"]) == rates["PointNet bye"]
     assert "overall" in capsys.readouterr().out
     assert (scene / "eval" / "success.png").stat().st_size > 5_000
-
-
-def model_dir_reference_ids(model_dir: Path) -> tuple[int, ...]:
-    return SceneModel.load(model_dir, device="cpu").bank.reference_ids
 
 
 def test_bad_model_directories_give_clear_errors(scene: Path, model_dir: Path, tmp_path: Path, capsys):
