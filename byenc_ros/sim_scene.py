@@ -20,6 +20,8 @@ import pybullet_data
 DATA_DIR = Path(pybullet_data.getDataPath())
 RANDOM_URDF_COUNT = 500  # random_urdfs 000..499 only
 THIN_M = 0.03  # smallest bounding-box side below which an object is tagged "thin"
+# half extents (m) of the parts that tell near-duplicate copies apart: plate, post, bar, cube
+DETAIL_SHAPES_M = ((0.02, 0.02, 0.005), (0.01, 0.01, 0.025), (0.025, 0.008, 0.008), (0.015, 0.015, 0.015))
 MIN_MOVE_M = 0.3  # a moved object ends at least this far from where it was
 
 PALETTE: dict[str, tuple[float, float, float]] = {
@@ -413,7 +415,7 @@ class Placer:
 
 
 class ObjectFactory:
-    """Draws objects: singles never share a mesh; near-duplicate groups share mesh and colour."""
+    """Draws objects: singles never share a mesh; near-duplicate groups share mesh, size and colour."""
 
     def __init__(self, rng: np.random.Generator, colours: ColourSource):
         self.rng = rng
@@ -444,32 +446,26 @@ class ObjectFactory:
         _, colour = self.colours.draw()
         return self.make(asset, float(self.rng.uniform(*asset.size_range)), colour, None, ())
 
-    def detail_part(self, placement: MeshPlacement, avoid: tuple[str, ...]) -> tuple[str, DetailPart]:
-        """A 2-4 cm box resting on the object's highest point, pulled a little towards its centre."""
-        vertices = placement.vertices
-        top = vertices[int(np.argmax(vertices[:, 2]))]
-        half = (float(self.rng.uniform(0.01, 0.02)), float(self.rng.uniform(0.01, 0.02)),
-                float(self.rng.uniform(0.01, 0.02)))
-        centre = (0.7 * float(top[0]), 0.7 * float(top[1]), float(top[2]) + half[2])
-        name, colour = self.colours.draw(avoid)
-        return name, DetailPart(half, centre, colour)
+    def detail_part(self, placement: MeshPlacement, half_extents: tuple[float, float, float],
+                    colour: tuple[float, float, float]) -> DetailPart:
+        """A small box resting on the object's highest point, pulled a little towards its centre."""
+        top = placement.vertices[int(np.argmax(placement.vertices[:, 2]))]
+        centre = (0.7 * float(top[0]), 0.7 * float(top[1]), float(top[2]) + half_extents[2])
+        return DetailPart(half_extents, centre, colour)
 
     def group(self, size: int) -> list[SceneObject]:
-        """Copies of one mesh in one colour; each but the first differs by size or by an attached part."""
+        """Copies of one product (mesh, size and colour); each but the first carries a small part, all parts
+        in one colour and each of another shape, so only the part's geometry tells two copies apart."""
+        if not 2 <= size <= len(DETAIL_SHAPES_M) + 1:
+            raise ValueError(f"near-duplicate group of {size}: 2 to {len(DETAIL_SHAPES_M) + 1} copies")
         asset = self.next_asset(near_duplicate=True)
         colour_name, colour = self.colours.draw()
+        _, part_colour = self.colours.draw((colour_name,))
         base_size = float(self.rng.uniform(*asset.size_range))
-        factors = [float(f) for f in self.rng.permutation([0.85, 0.9, 1.1, 1.15])]
-        members = [self.make(asset, base_size, colour, None, ("near_duplicate",))]
-        used_colours = (colour_name,)
-        for _ in range(size - 1):
-            if self.rng.uniform() < 0.5 and factors:
-                members.append(self.make(asset, base_size * factors.pop(), colour, None, ("near_duplicate",)))
-            else:
-                part_name, part = self.detail_part(place_mesh(asset, base_size), used_colours)
-                used_colours = (*used_colours, part_name)
-                members.append(self.make(asset, base_size, colour, part, ("near_duplicate",)))
-        return members
+        placement = place_mesh(asset, base_size)
+        shapes = [DETAIL_SHAPES_M[int(i)] for i in self.rng.permutation(len(DETAIL_SHAPES_M))[: size - 1]]
+        parts = [None, *(self.detail_part(placement, shape, part_colour) for shape in shapes)]
+        return [self.make(asset, base_size, colour, part, ("near_duplicate",)) for part in parts]
 
 
 def make_objects(factory: ObjectFactory, count: int, near_duplicates: bool) -> list[SceneObject]:

@@ -9,11 +9,14 @@ embeddings: k-NN (k = 10) vote accuracy per new observation, and association suc
 the per-object vote shares, as BYE does). Example:
 
     .venv/bin/python scripts/benchmark_training.py --scene /tmp/scene7 --set temperature=0.2
+
+`--profile` also prints where the training time goes: the torch operators by self CPU time.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -24,6 +27,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 from scipy.optimize import linear_sum_assignment
+from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -94,6 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--query-views", type=int, default=20, help="synthetic: new-trial views per object")
     parser.add_argument("--seed", type=int, default=0, help="synthetic: scene seed")
     parser.add_argument("--out", type=Path, help="keep the training outputs here")
+    parser.add_argument("--profile", action="store_true", help="print the torch operators by self CPU time")
     args = parser.parse_args(argv)
 
     values = yaml.safe_load(args.config.read_text()) if args.config else {}
@@ -108,9 +113,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     scene_s = time.perf_counter() - started
     load_before = os.getloadavg()[0]
-    with tempfile.TemporaryDirectory() as scratch:
+    profiler = profile(activities=[ProfilerActivity.CPU]) if args.profile else contextlib.nullcontext()
+    with tempfile.TemporaryDirectory() as scratch, profiler:
         result = train_encoder(points, labels, config, args.out or Path(scratch))
         model = EmbeddingModel.load(result.checkpoint_path)
+    if args.profile:
+        print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
     model.l2_normalize = False
     started = time.perf_counter()
     bank = model.embed(points)

@@ -15,7 +15,7 @@ from byenc_ros.cli.trainer import main as trainer_main
 from byenc_ros.mapping import load_observations
 from byenc_ros.scene_model import SceneModel
 from byenc_ros.schemas import load_schema
-from byenc_ros.simulator import simulate
+from byenc_ros.simulator import Realism, simulate
 
 TINY_TRAINING = {"arch": "pointnet", "num_points": 128, "batch_size": 32, "max_iterations": 120, "val_every": 20,
                  "progress": False, "seed": 0}
@@ -24,7 +24,8 @@ TINY_TRAINING = {"arch": "pointnet", "num_points": 128, "batch_size": 32, "max_i
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("scene")
-    simulate(out, seed=11, frames=36, width=160, height=120, num_objects=10)
+    # no near-duplicate groups: at 160x120 the 1-2.5 cm parts that tell copies apart are a pixel or two
+    simulate(out, seed=12, frames=36, width=160, height=120, num_objects=14, realism=Realism(near_duplicates=False))
     return out
 
 

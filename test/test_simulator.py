@@ -184,9 +184,12 @@ def test_near_duplicate_groups() -> None:
     for members in found:
         assert 2 <= len(members) <= 4
         assert len({obj.colour for obj in members}) == 1
+        assert len({obj.placement.mesh_scale for obj in members}) == 1
         assert all("near_duplicate" in obj.tags for obj in members)
-        signatures = {(round(obj.height, 4), obj.detail) for obj in members}
-        assert len(signatures) == len(members), "copies must differ by size or attached part"
+        parts = [obj.detail for obj in members if obj.detail is not None]
+        assert len(parts) == len(members) - 1
+        assert len({part.colour for part in parts}) == 1
+        assert len({part.half_extents for part in parts}) == len(parts), "copies must differ by the part's shape"
     assert groups(False) == []
 
 
