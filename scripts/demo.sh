@@ -20,14 +20,23 @@ echo "== evaluate (offline) -> $OUT/eval"
 $PY -m byenc_ros.cli.evaluate --model "$OUT/model" --bag "$OUT/scene/new" --gt "$OUT/scene/gt.json" \
   --output "$OUT/eval/associations.json" --chart "$OUT/eval/success.png"
 
-echo "== live: pipeline node + play the new trial at 1x + listen on /byenc/associations"
-$PY -m byenc_ros.nodes.pipeline --ros-args --params-file config/byenc.yaml -p model_dir:="$OUT/model" \
-  > "$OUT/pipeline.log" 2>&1 &
-pipeline=$!
-trap 'kill -INT $pipeline 2>/dev/null || true' EXIT
+echo "== live: mapper, encoder, association nodes + play the new trial at 1x + listen on /byenc/associations"
+# Separate processes, as `ros2 run byenc_ros <node>` starts them: the one-process `pipeline` falls
+# behind 1x on this scene (see README, Live nodes).
+nodes=()
+for node in encoder_node association_node mapper_node; do
+  $PY -m byenc_ros.nodes.$node --ros-args --params-file config/byenc.yaml -p model_dir:="$OUT/model" \
+    > "$OUT/$node.log" 2>&1 &
+  nodes+=($!)
+done
+trap 'kill -INT "${nodes[@]}" 2>/dev/null || true' EXIT
+for ready in "encoder_node.log:-> /byenc/votes" "association_node.log:-> /byenc/associations"; do
+  for _ in $(seq 600); do grep -q -- "${ready#*:}" "$OUT/${ready%%:*}" && break; sleep 0.1; done
+done
+sleep 3  # DDS discovery between the nodes: observations published before it completes are lost
 $PY -m byenc_ros.cli.listen --quiet --output "$OUT/live_associations.json" --timeout 300 &
 listener=$!
 $PY -m byenc_ros.cli.play --bag "$OUT/scene/new" --wait-subscribers 60 > "$OUT/play.log" 2>&1
 wait $listener
-kill -INT $pipeline && wait $pipeline || true
+kill -INT "${nodes[@]}" && wait "${nodes[@]}" || true
 echo "== done in $(( $(date +%s) - started )) s; outputs in $OUT"
