@@ -27,6 +27,7 @@ from byenc_ros.conversions import ConversionError, unpack_cloud
 from byenc_ros.evaluation import DEFAULT_METHOD, usable_clouds
 from byenc_ros.live import clouds_from_instances
 from byenc_ros.nodes.common import (
+    WARNING_PERIOD_PARAMETER,
     ParameterTable,
     ProblemLog,
     StartupError,
@@ -57,7 +58,7 @@ PARAMETERS: ParameterTable = {
     "idle_timeout_s": (5.0, "publish the final assignment after this long without votes [s]"),
     "world_frame": (WORLD_FRAME, "frame id of the markers"),
     "qos_depth": (50, "history depth of the reliable votes subscription"),
-    "warning_period_s": (5.0, "bad-input warnings of one kind are shown at most once per this period [s]"),
+    **WARNING_PERIOD_PARAMETER,
 }
 
 

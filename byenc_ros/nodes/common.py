@@ -20,6 +20,11 @@ from byenc_ros.resources import resource_path
 # name -> (default, description); the default fixes the parameter's type.
 ParameterTable = Mapping[str, tuple[Any, str]]
 
+# the parameter of every node's ProblemLog
+WARNING_PERIOD_PARAMETER: ParameterTable = {
+    "warning_period_s": (5.0, "bad-input warnings of one kind are shown at most once per this period [s]"),
+}
+
 
 FASTDDS_PROFILE_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
 

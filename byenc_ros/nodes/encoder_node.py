@@ -17,6 +17,7 @@ from byenc_ros.checkpoint import CheckpointError
 from byenc_ros.conversions import ConversionError, stamp_to_ns, unpack_cloud
 from byenc_ros.live import observations_from_cloud
 from byenc_ros.nodes.common import (
+    WARNING_PERIOD_PARAMETER,
     ParameterTable,
     ProblemLog,
     StartupError,
@@ -36,7 +37,7 @@ PARAMETERS: ParameterTable = {
     "observations_topic": ("/byenc/observations", "input: per-frame partial observations"),
     "votes_topic": ("/byenc/votes", "output: per-frame neighbour reference ids and distances (JSON)"),
     "qos_depth": (50, "history depth of the reliable input and output"),
-    "warning_period_s": (5.0, "bad-input warnings of one kind are shown at most once per this period [s]"),
+    **WARNING_PERIOD_PARAMETER,
 }
 
 

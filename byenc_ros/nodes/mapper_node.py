@@ -16,6 +16,7 @@ from byenc_ros.conversions import ConversionError, frame_from_messages, stamp_to
 from byenc_ros.live import frame_problems, instances_cloud, observation_cloud
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes.common import (
+    WARNING_PERIOD_PARAMETER,
     ParameterTable,
     ProblemLog,
     declare_parameters,
@@ -46,7 +47,7 @@ PARAMETERS: ParameterTable = {
     "instance_map_period_s": (1.0, "seconds between /byenc/instances updates (only when the map changed)"),
     "world_frame": (WORLD_FRAME, "frame id of /byenc/instances (the frame of the camera poses)"),
     "camera_frame": (CAMERA_FRAME, "frame id of /byenc/observations when the colour image has none"),
-    "warning_period_s": (5.0, "bad-input warnings of one kind are shown at most once per this period [s]"),
+    **WARNING_PERIOD_PARAMETER,
 }
 
 
