@@ -5,8 +5,8 @@ Scene: a simulated scene directory (`simulate --out DIR`: DIR/reference, DIR/new
 trials are mapped into observations, or (no --scene) synthetic partial views of random shapes, a new
 trial being fresh views of the same objects. Trains on the reference observations with
 `train_encoder`, embeds both trials with the kept checkpoint and reports, with raw and L2-normalised
-embeddings: k-NN (k = 10) vote accuracy per new observation, and association success (Hungarian on
-the per-object vote shares, as BYE does). Example:
+embeddings: k-NN (k = 10) vote accuracy per new observation (all, and of near-duplicate objects),
+and association success (Hungarian on the per-object vote shares, as BYE does). Example:
 
     .venv/bin/python scripts/benchmark_training.py --scene /tmp/scene7 --set temperature=0.2
 
@@ -38,8 +38,10 @@ from byenc_ros.synthetic_shapes import make_scene, views_of  # noqa: E402
 from byenc_ros.training import TrainConfig, train_encoder  # noqa: E402
 
 
-def simulated_scene(scene: Path) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray]:
-    """Reference clouds + ids, new clouds + the gt reference id of each (-1: none)."""
+def simulated_scene(
+    scene: Path,
+) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray, set[int]]:
+    """Reference clouds + ids, new clouds + the gt reference id of each (-1: none), near-duplicate new ids."""
     trials = {}
     for trial in ("reference", "new"):
         observations = InstanceMap().integrate_all(TrialReader(scene / trial)).observations
@@ -48,39 +50,49 @@ def simulated_scene(scene: Path) -> tuple[list[np.ndarray], np.ndarray, list[np.
     new_to_reference = {
         o["new_id"]: o["reference_id"] for o in gt["objects"] if o["reference_id"] is not None
     }
+    near_duplicates = {o["new_id"] for o in gt["objects"] if "near_duplicate" in o.get("tags", [])}
     new_ids = trials["new"][1]
     truth = np.array([new_to_reference.get(int(i), -1) for i in new_ids])
-    return *trials["reference"], trials["new"][0], np.stack([new_ids, truth], axis=1)
+    return *trials["reference"], trials["new"][0], np.stack([new_ids, truth], axis=1), near_duplicates
 
 
 def synthetic_scene(
     args: argparse.Namespace,
-) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray]:
+) -> tuple[list[np.ndarray], np.ndarray, list[np.ndarray], np.ndarray, set[int]]:
     objects, points, labels = make_scene(
         args.objects, args.views, args.seed, near_duplicates=args.near_duplicates
     )
     queries, query_ids = views_of(objects, args.query_views, np.random.default_rng(args.seed + 1000))
-    return points, labels, queries, np.stack([query_ids, query_ids], axis=1)
+    return points, labels, queries, np.stack([query_ids, query_ids], axis=1), set()
 
 
 def association_scores(
-    bank: np.ndarray, bank_ids: np.ndarray, queries: np.ndarray, query_truth: np.ndarray, k: int = 10
-) -> tuple[float, float]:
-    """(per-observation k-NN vote accuracy, Hungarian success over the new objects with a gt match)."""
+    bank: np.ndarray,
+    bank_ids: np.ndarray,
+    queries: np.ndarray,
+    query_truth: np.ndarray,
+    near_duplicates: set[int],
+    k: int = 10,
+) -> tuple[float, float, float]:
+    """Per-observation k-NN vote accuracy (all; near-duplicate objects only: nan if none) and
+    Hungarian success over the new objects with a gt match."""
     ids = np.unique(bank_ids)
     distances = (queries**2).sum(1)[:, None] - 2 * queries @ bank.T + (bank**2).sum(1)[None, :]
     neighbours = bank_ids[np.argpartition(distances, k, axis=1)[:, :k]]
     votes = (neighbours[:, :, None] == ids[None, None, :]).sum(axis=1)
     new_ids, truth = query_truth[:, 0], query_truth[:, 1]
     matched = truth >= 0
-    per_observation = float((ids[votes.argmax(axis=1)] == truth)[matched].mean())
+    correct = ids[votes.argmax(axis=1)] == truth
+    per_observation = float(correct[matched].mean())
+    near_duplicate = matched & np.isin(new_ids, list(near_duplicates))
+    per_near_duplicate = float(correct[near_duplicate].mean()) if near_duplicate.any() else float("nan")
     objects = np.unique(new_ids)
     tally = np.stack([votes[new_ids == o].sum(axis=0) for o in objects]).astype(np.float64)
     rows, cols = linear_sum_assignment(-tally / tally.sum(axis=1, keepdims=True))
     assigned = dict(zip(objects[rows], ids[cols], strict=True))
     expected = {int(o): int(truth[new_ids == o][0]) for o in objects if truth[new_ids == o][0] >= 0}
     success = float(np.mean([assigned.get(o) == r for o, r in expected.items()]))
-    return per_observation, success
+    return per_observation, per_near_duplicate, success
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     config = TrainConfig.from_dict({**values, "progress": values.get("progress", False)})
 
     started = time.perf_counter()
-    points, labels, queries, query_truth = (
+    points, labels, queries, query_truth, near_duplicates = (
         simulated_scene(args.scene) if args.scene else synthetic_scene(args)
     )
     scene_s = time.perf_counter() - started
@@ -129,8 +141,13 @@ def main(argv: list[str] | None = None) -> int:
         b, q = (
             e / np.linalg.norm(e, axis=1, keepdims=True) if normalise else e for e in (bank, query_embeddings)
         )
-        per_observation, success = association_scores(b, labels, q, query_truth)
-        scores.append(f"{name}: obs_acc={per_observation:.3f} success={success:.3f}")
+        per_observation, per_near_duplicate, success = association_scores(
+            b, labels, q, query_truth, near_duplicates
+        )
+        scores.append(
+            f"{name}: obs_acc={per_observation:.3f} near_duplicate_obs_acc={per_near_duplicate:.3f} "
+            f"success={success:.3f}"
+        )
     print(
         f"scene={args.scene or f'synthetic seed {args.seed}'} ({scene_s:.0f} s) reference_obs={len(points)} "
         f"ids={len(np.unique(labels))} new_obs={len(queries)} overrides={values}\n"
