@@ -54,7 +54,7 @@ class TrainConfig:
     lr: float = 0.003
     temperature: float = 0.1
     epochs: float = 300.0
-    max_iterations: int | None = 800
+    max_iterations: int | None = 400
     val_fraction: float = 0.1
     val_every: int = 50
     patience: int | None = None

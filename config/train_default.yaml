@@ -8,7 +8,7 @@ batch_size: 64            # anchors per iteration; each gets one positive -> 128
 lr: 0.003                 # Adam
 temperature: 0.1          # NT-Xent tau
 epochs: 300               # upper bound; max_iterations caps the CPU schedule first
-max_iterations: 800       # at 400 the validation loss was still falling; 800 raised near-duplicate accuracy
+max_iterations: 400
 val_fraction: 0.1         # stratified by id, seeded
 val_every: 50             # iterations between validations; the best-validation checkpoint is kept
 patience: null            # validations without improvement before stopping early (null = never)

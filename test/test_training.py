@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +11,6 @@ import pytest
 import torch
 
 from byenc_ros.checkpoint import EmbeddingModel, EncoderCheckpoint
-from byenc_ros.cli.trainer import training_config
 from byenc_ros.preprocess import preprocess_batch
 from byenc_ros.synthetic_shapes import make_scene, views_of
 from byenc_ros.training import (
@@ -80,12 +78,6 @@ def test_pair_sampler_draws_other_observations_of_the_same_id():
 def test_shipped_configs_load_and_unknown_keys_are_rejected(tmp_path: Path):
     default = TrainConfig.from_yaml(CONFIG_DIR / "train_default.yaml")
     assert default == TrainConfig()
-    dgcnn = TrainConfig.from_yaml(CONFIG_DIR / "train_dgcnn.yaml")
-    assert dgcnn == replace(default, arch="dgcnn", max_iterations=400)
-    # the trainer's defaults: the schedule of the chosen architecture; --arch on a given file only swaps the backbone
-    assert training_config(None, None, None, True) == default
-    assert training_config(None, "dgcnn", "cpu", False) == replace(dgcnn, device="cpu", progress=False)
-    assert training_config(CONFIG_DIR / "train_default.yaml", "dgcnn", None, True) == replace(default, arch="dgcnn")
     paper = TrainConfig.from_yaml(CONFIG_DIR / "train_paper.yaml")
     assert (paper.num_points, paper.epochs, paper.max_iterations, paper.val_every) == (1024, 300, None, 300)
     assert (paper.batch_size, paper.lr) == (64, 0.003)

@@ -15,27 +15,20 @@ from byenc_ros.scene_model import train_scene_model
 from byenc_ros.training import TrainConfig
 
 
-def training_config(path: Path | None, arch: str | None, device: str | None, progress: bool) -> TrainConfig:
-    """The config file (default: the shipped CPU schedule of the architecture) with the command-line overrides."""
-    default = "train_dgcnn.yaml" if arch == "dgcnn" else "train_default.yaml"
-    config = TrainConfig.from_yaml(path or resource_path("config", default))
-    overrides = {"arch": arch, "device": device, "progress": None if progress else False}
-    return replace(config, **{k: v for k, v in overrides.items() if v is not None})
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="trainer", description=__doc__)
     parser.add_argument("--bag", type=Path, required=True, help="reference trial bag")
     parser.add_argument("--out", type=Path, required=True, help="model directory to write")
-    parser.add_argument("--config", type=Path, help="training config YAML (default config/train_default.yaml; "
-                        "with --arch dgcnn config/train_dgcnn.yaml)")
+    parser.add_argument("--config", type=Path, help="training config YAML (default config/train_default.yaml)")
     parser.add_argument("--arch", choices=("pointnet", "dgcnn"), help="override the config's backbone")
     parser.add_argument("--device", help="override the config's device (auto, cpu, cuda)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_trial_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
-    config = training_config(args.config, args.arch, args.device, not args.no_progress)
+    config = TrainConfig.from_yaml(args.config or resource_path("config", "train_default.yaml"))
+    overrides = {"arch": args.arch, "device": args.device, "progress": False if args.no_progress else None}
+    config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     reader = TrialReader(args.bag, topics_from_args(args), args.slop)
     try:
         summary = train_scene_model(reader, args.out, config, map_config_from_args(args))
