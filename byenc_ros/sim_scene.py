@@ -432,9 +432,8 @@ class ObjectFactory:
             return asset
         return random_urdf_asset(self.random_left.pop())
 
-    def make(self, asset: Asset, longest_side: float, colour: tuple[float, float, float],
+    def make(self, asset: Asset, placement: MeshPlacement, colour: tuple[float, float, float],
              detail: DetailPart | None, tags: tuple[str, ...]) -> SceneObject:
-        placement = place_mesh(asset, longest_side)
         extent = placement.vertices.max(axis=0) - placement.vertices.min(axis=0)
         if float(extent.min()) < THIN_M:
             tags = (*tags, "thin")
@@ -444,7 +443,7 @@ class ObjectFactory:
     def single(self) -> SceneObject:
         asset = self.next_asset()
         _, colour = self.colours.draw()
-        return self.make(asset, float(self.rng.uniform(*asset.size_range)), colour, None, ())
+        return self.make(asset, place_mesh(asset, float(self.rng.uniform(*asset.size_range))), colour, None, ())
 
     def detail_part(self, placement: MeshPlacement, half_extents: tuple[float, float, float],
                     colour: tuple[float, float, float]) -> DetailPart:
@@ -465,7 +464,7 @@ class ObjectFactory:
         placement = place_mesh(asset, base_size)
         shapes = [DETAIL_SHAPES_M[int(i)] for i in self.rng.permutation(len(DETAIL_SHAPES_M))[: size - 1]]
         parts = [None, *(self.detail_part(placement, shape, part_colour) for shape in shapes)]
-        return [self.make(asset, base_size, colour, part, ("near_duplicate",)) for part in parts]
+        return [self.make(asset, placement, colour, part, ("near_duplicate",)) for part in parts]
 
 
 def make_objects(factory: ObjectFactory, count: int, near_duplicates: bool) -> list[SceneObject]:
