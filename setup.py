@@ -27,6 +27,7 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.xml")),
         (f"share/{PACKAGE}/msg_schemas", glob("msg_schemas/*.json")),
     ],
     install_requires=["setuptools"],
@@ -35,7 +36,9 @@ setup(
     maintainer_email="byenc-maintainers@example.com",
     description="BYE per-scene encoder object association for ROS 2.",
     license="Apache-2.0",
-    tests_require=["pytest"],
+    # colcon test picks pytest when the "test" extra names it (colcon-core reads extras_require; setuptools
+    # ignores tests_require, and colcon then falls back to unittest, which finds nothing)
+    extras_require={"test": ["pytest"]},
     entry_points={
         "console_scripts": [f"{name} = {target}" for name, target in CONSOLE_SCRIPTS.items()],
     },

@@ -13,8 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-ASSOCIATIONS_SCHEMA = "byenc_ros/associations/1"
-
 
 def _unique_ids(ids: Sequence[int] | np.ndarray, what: str) -> np.ndarray:
     array = np.asarray(ids)
@@ -204,46 +202,3 @@ class AssociationState:
             unmatched_new_ids=tuple(i for i in new_ids.tolist() if i not in matches),
             unmatched_reference_ids=tuple(i for i in self.reference_ids if i not in matched_refs),
         )
-
-    def to_payload(
-        self,
-        stamp_sec: int,
-        stamp_nanosec: int,
-        *,
-        final: bool,
-        method: str,
-        assignment: Assignment | None = None,
-    ) -> dict:
-        """The associations payload (msg_schemas/associations.schema.json) for an assignment of this
-        state (default: self.assign()). Extra per-object field: "probabilities" (non-zero vote shares)."""
-        if not (isinstance(stamp_sec, int | np.integer) and isinstance(stamp_nanosec, int | np.integer)):
-            raise ValueError(f"stamp must be integers, got {stamp_sec!r}, {stamp_nanosec!r}")
-        if stamp_sec < 0 or not 0 <= stamp_nanosec < 1_000_000_000:
-            raise ValueError(f"invalid stamp {stamp_sec}.{stamp_nanosec:09d}")
-        if assignment is None:
-            assignment = self.assign()
-        if assignment.reference_ids != self.reference_ids:
-            raise ValueError("assignment was computed for other reference ids")
-        objects = []
-        for new_id in assignment.new_ids:
-            votes = self.tally(new_id)
-            total = sum(votes.values())
-            objects.append(
-                {
-                    "new_id": int(new_id),
-                    "reference_id": assignment.reference_of(new_id),
-                    "score": assignment.score_of(new_id),
-                    "majority_id": self.majority(new_id),
-                    "votes": {str(ref): count for ref, count in votes.items()},
-                    "observations": self.observations(new_id),
-                    "probabilities": {str(ref): count / total for ref, count in votes.items()},
-                }
-            )
-        return {
-            "schema": ASSOCIATIONS_SCHEMA,
-            "stamp": {"sec": int(stamp_sec), "nanosec": int(stamp_nanosec)},
-            "final": bool(final),
-            "method": str(method),
-            "objects": objects,
-            "unmatched_reference_ids": [int(i) for i in assignment.unmatched_reference_ids],
-        }

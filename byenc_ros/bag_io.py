@@ -22,12 +22,9 @@ from rosbags.typesys import Stores, get_typestore
 
 from byenc_ros.conversions import (
     ConversionError,
-    camera_info_fields,
-    depth_to_millimetres,
+    MessageFields,
     frame_from_messages,
-    image_fields,
-    matrix_to_pose_fields,
-    ns_to_stamp,
+    frame_message_fields,
     stamp_to_ns,
 )
 from byenc_ros.frames import Frame
@@ -183,33 +180,16 @@ def read_trial(path: Path, topics: TrialTopics = TrialTopics(), slop_s: float = 
     return iter(TrialReader(path, topics, slop_s))
 
 
-def _header(stamp_ns: int, frame_id: str) -> Any:
-    types = TYPESTORE.types
-    sec, nanosec = ns_to_stamp(stamp_ns)
-    return types["std_msgs/msg/Header"](stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
-                                        frame_id=frame_id)
+def bag_message(spec: MessageFields) -> Any:
+    """MessageFields -> the rosbags Jazzy typestore message (nested messages built first)."""
+    return TYPESTORE.types[spec.type_name](**{
+        name: bag_message(value) if isinstance(value, MessageFields) else value for name, value in spec.fields.items()
+    })
 
 
 def frame_messages(frame: Frame) -> dict[str, Any]:
     """Frame -> rosbags messages of the five contract topics (key -> message)."""
-    types = TYPESTORE.types
-    Image = types["sensor_msgs/msg/Image"]
-    header = _header(frame.stamp_ns, CAMERA_FRAME)
-    roi = types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
-    (px, py, pz), (qx, qy, qz, qw) = matrix_to_pose_fields(frame.T_world_cam)
-    pose = types["geometry_msgs/msg/Pose"](
-        position=types["geometry_msgs/msg/Point"](x=px, y=py, z=pz),
-        orientation=types["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
-    )
-    return {
-        "color": Image(header=header, **image_fields(frame.rgb, "rgb8")),
-        "depth": Image(header=header, **image_fields(depth_to_millimetres(frame.depth_m), "16UC1")),
-        "instances": Image(header=header, **image_fields(frame.instances.astype("uint16"), "16UC1")),
-        "camera_info": types["sensor_msgs/msg/CameraInfo"](
-            header=header, roi=roi, **camera_info_fields(frame.K, frame.width, frame.height)
-        ),
-        "pose": types["geometry_msgs/msg/PoseStamped"](header=_header(frame.stamp_ns, WORLD_FRAME), pose=pose),
-    }
+    return {key: bag_message(spec) for key, spec in frame_message_fields(frame, CAMERA_FRAME, WORLD_FRAME).items()}
 
 
 def write_trial(path: Path, frames: Iterable[Frame], topics: TrialTopics = TrialTopics()) -> int:
@@ -227,9 +207,11 @@ def write_trial(path: Path, frames: Iterable[Frame], topics: TrialTopics = Trial
             for key, topic in topics.by_key().items()
         }
         for frame in frames:
-            if frame.instances.size and int(frame.instances.max()) > 65535:
-                raise BagError(f"frame {frame.stamp_ns}: instance id above 65535 does not fit 16UC1")
-            for key, message in frame_messages(frame).items():
+            try:
+                messages = frame_messages(frame)
+            except ConversionError as error:
+                raise BagError(str(error)) from error
+            for key, message in messages.items():
                 data = TYPESTORE.serialize_cdr(message, TOPIC_TYPES[key])
                 writer.write(connections[key], frame.stamp_ns, bytes(data))
             count += 1

@@ -21,6 +21,7 @@ from byenc_ros.encoders import ProjectionHead, build_encoder
 from byenc_ros.preprocess import preprocess_batch
 
 CHECKPOINT_FORMAT = "byenc_ros/encoder-checkpoint/1"
+CHECKPOINT_NAME = "encoder.pt"  # file name of the encoder checkpoint in a model directory
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
 

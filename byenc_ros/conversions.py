@@ -236,7 +236,7 @@ def depth_to_millimetres(depth_m: np.ndarray) -> np.ndarray:
 
 
 def camera_info_fields(K: np.ndarray, width: int, height: int) -> dict[str, Any]:
-    """Pinhole, rectified CameraInfo fields (roi omitted: it is a nested message)."""
+    """Pinhole, rectified CameraInfo fields but header and roi (nested messages)."""
     P = np.zeros((3, 4))
     P[:3, :3] = K
     return {
@@ -252,6 +252,61 @@ def camera_info_fields(K: np.ndarray, width: int, height: int) -> dict[str, Any]
     }
 
 
+@dataclass(frozen=True)
+class MessageFields:
+    """A message as its type name and every field's value (nested messages are MessageFields too; arrays
+    are numpy): one description that the rosbags (bag_io) and rclpy (ros_messages) builders both turn
+    into their own message classes."""
+
+    type_name: str
+    fields: dict[str, Any]
+
+
+def header_fields(stamp_ns: int, frame_id: str) -> MessageFields:
+    sec, nanosec = ns_to_stamp(stamp_ns)
+    return MessageFields("std_msgs/msg/Header", {
+        "stamp": MessageFields("builtin_interfaces/msg/Time", {"sec": sec, "nanosec": nanosec}),
+        "frame_id": frame_id,
+    })
+
+
+def image_message_fields(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) -> MessageFields:
+    return MessageFields("sensor_msgs/msg/Image",
+                         {"header": header_fields(stamp_ns, frame_id), **image_fields(pixels, encoding)})
+
+
+def camera_info_message_fields(K: np.ndarray, width: int, height: int, stamp_ns: int,
+                               frame_id: str) -> MessageFields:
+    roi = MessageFields("sensor_msgs/msg/RegionOfInterest",
+                        {"x_offset": 0, "y_offset": 0, "height": 0, "width": 0, "do_rectify": False})
+    return MessageFields("sensor_msgs/msg/CameraInfo", {"header": header_fields(stamp_ns, frame_id),
+                                                        **camera_info_fields(K, width, height), "roi": roi})
+
+
+def pose_message_fields(T: np.ndarray, stamp_ns: int, frame_id: str) -> MessageFields:
+    (x, y, z), (qx, qy, qz, qw) = matrix_to_pose_fields(T)
+    pose = MessageFields("geometry_msgs/msg/Pose", {
+        "position": MessageFields("geometry_msgs/msg/Point", {"x": x, "y": y, "z": z}),
+        "orientation": MessageFields("geometry_msgs/msg/Quaternion", {"x": qx, "y": qy, "z": qz, "w": qw}),
+    })
+    return MessageFields("geometry_msgs/msg/PoseStamped", {"header": header_fields(stamp_ns, frame_id), "pose": pose})
+
+
+def frame_message_fields(frame: Frame, camera_frame: str, world_frame: str) -> dict[str, MessageFields]:
+    """Frame -> the five contract messages (synchroniser key -> fields), as a camera driver sends them:
+    rgb8 colour, 16UC1 millimetre depth, 16UC1 instance ids, CameraInfo, PoseStamped in world_frame."""
+    if frame.instances.size and int(frame.instances.max()) > 65535:
+        raise ConversionError(f"frame {frame.stamp_ns}: instance id above 65535 does not fit 16UC1")
+    stamp = frame.stamp_ns
+    return {
+        "color": image_message_fields(frame.rgb, "rgb8", stamp, camera_frame),
+        "depth": image_message_fields(depth_to_millimetres(frame.depth_m), "16UC1", stamp, camera_frame),
+        "instances": image_message_fields(frame.instances.astype(np.uint16), "16UC1", stamp, camera_frame),
+        "camera_info": camera_info_message_fields(frame.K, frame.width, frame.height, stamp, camera_frame),
+        "pose": pose_message_fields(frame.T_world_cam, stamp, world_frame),
+    }
+
+
 # sensor_msgs/PointField datatypes
 POINTFIELD_DTYPES: dict[int, np.dtype] = {
     1: np.dtype(np.int8),
@@ -263,58 +318,39 @@ POINTFIELD_DTYPES: dict[int, np.dtype] = {
     7: np.dtype(np.float32),
     8: np.dtype(np.float64),
 }
-FLOAT32, UINT32 = 7, 6
-
-# (name, offset, datatype, count) of the clouds this package publishes: x, y, z, packed rgb, instance_id.
-CLOUD_FIELDS: tuple[tuple[str, int, int, int], ...] = (
-    ("x", 0, FLOAT32, 1),
-    ("y", 4, FLOAT32, 1),
-    ("z", 8, FLOAT32, 1),
-    ("rgb", 12, FLOAT32, 1),
-    ("instance_id", 16, UINT32, 1),
-)
-CLOUD_POINT_STEP = 20
-_CLOUD_DTYPE = np.dtype(
-    {"names": ["x", "y", "z", "rgb", "instance_id"],
-     "formats": ["<f4", "<f4", "<f4", "<u4", "<u4"],
-     "offsets": [0, 4, 8, 12, 16], "itemsize": CLOUD_POINT_STEP}
-)
 
 
-def pack_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> np.ndarray:
-    """(N,3) xyz, (N,3) uint8 or [0,1] float rgb, (N,) ids -> flat uint8 PointCloud2 data (CLOUD_FIELDS)."""
-    colour = np.asarray(rgb)
-    if colour.dtype != np.uint8:
-        colour = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8)
-    colour = colour.astype(np.uint32)
-    points = np.empty(len(xyz), dtype=_CLOUD_DTYPE)
-    points["x"], points["y"], points["z"] = (np.asarray(xyz, dtype=np.float32)[:, i] for i in range(3))
-    points["rgb"] = (colour[:, 0] << 16) | (colour[:, 1] << 8) | colour[:, 2]
-    points["instance_id"] = np.asarray(instance_ids, dtype=np.uint32)
-    return points.view(np.uint8).reshape(-1)
+def point_fields(dtype: np.dtype) -> tuple[tuple[str, int, int, int], ...]:
+    """(name, offset, datatype, count) of every field of a little-endian structured point dtype."""
+    datatype_of = {np.dtype(t).newbyteorder("<"): code for code, t in POINTFIELD_DTYPES.items()}
+    return tuple((name, int(offset), datatype_of[field.newbyteorder("<")], 1)
+                 for name, (field, offset) in dtype.fields.items())
 
 
-def unpack_cloud(msg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """PointCloud2 with x, y, z, rgb, instance_id -> (N,3) float32 xyz, (N,3) uint8 rgb, (N,) int64 ids."""
+def read_point_fields(msg: Any, dtypes: dict[str, np.dtype | None]) -> dict[str, np.ndarray]:
+    """PointCloud2 -> {name: (N,) array} of the named fields, honouring offsets, row padding and endianness.
+
+    dtypes[name] reinterprets a field's bytes (e.g. packed rgb float32 as uint32); None keeps its datatype."""
     offsets = {f.name: (int(f.offset), int(f.datatype)) for f in msg.fields}
-    missing = [name for name, *_ in CLOUD_FIELDS if name not in offsets]
+    missing = [name for name in dtypes if name not in offsets]
     if missing:
         raise ConversionError(f"point cloud lacks fields {missing}")
-    count = int(msg.width) * int(msg.height)
+    height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
     raw = _as_uint8(msg.data)
-    if raw.size < row_step * int(msg.height) or row_step < point_step * int(msg.width):
-        raise ConversionError(f"point cloud data has {raw.size} bytes, expected {row_step * int(msg.height)}")
-    rows = raw[: row_step * int(msg.height)].reshape(int(msg.height), row_step)[:, : point_step * int(msg.width)]
-    points = np.ascontiguousarray(rows).reshape(count, point_step)
+    if raw.size < row_step * height or row_step < point_step * width:
+        raise ConversionError(f"point cloud data has {raw.size} bytes, expected {row_step * height}")
+    rows = raw[: row_step * height].reshape(height, row_step)[:, : point_step * width]
+    points = np.ascontiguousarray(rows).reshape(height * width, point_step)
     order = ">" if msg.is_bigendian else "<"
-
-    def column(name: str, as_dtype: np.dtype | None = None) -> np.ndarray:
+    columns = {}
+    for name, as_dtype in dtypes.items():
         offset, datatype = offsets[name]
-        dtype = (as_dtype or POINTFIELD_DTYPES[datatype]).newbyteorder(order)
-        return np.ascontiguousarray(points[:, offset : offset + dtype.itemsize]).view(dtype).reshape(count)
-
-    xyz = np.stack([column(axis).astype(np.float32) for axis in "xyz"], axis=1)
-    packed = column("rgb", np.dtype(np.uint32)).astype(np.uint32)
-    rgb = np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1).astype(np.uint8)
-    return xyz, rgb, column("instance_id").astype(np.int64)
+        if as_dtype is None and datatype not in POINTFIELD_DTYPES:
+            raise ConversionError(f"point cloud field {name} has unknown datatype {datatype}")
+        dtype = np.dtype(as_dtype or POINTFIELD_DTYPES[datatype]).newbyteorder(order)
+        if offset + dtype.itemsize > point_step:
+            raise ConversionError(f"point cloud field {name} at offset {offset} lies outside the point")
+        column = np.ascontiguousarray(points[:, offset: offset + dtype.itemsize]).view(dtype).reshape(-1)
+        columns[name] = column.astype(dtype.newbyteorder("="))
+    return columns

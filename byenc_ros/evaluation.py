@@ -1,111 +1,21 @@
-"""Offline association of a new trial against a scene model, and success rates against gt.json.
-
-The per-frame loop here is what the live nodes do message by message: integrate the frame into
-the new map, embed its observations as one batch, vote with the k nearest bank entries.
-"""
+"""Success rates of an assignment against a simulated scene's gt.json: overall, per category and per tag."""
 
 from __future__ import annotations
 
 import json
 from collections import defaultdict
-from collections.abc import Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from byenc_ros.association import Assignment, AssociationState, ScoreMatrix
-from byenc_ros.frames import Frame
-from byenc_ros.mapping import InstanceMap, MapConfig
-from byenc_ros.scene_model import SceneModel
-from byenc_ros.scores import make_score_provider
+from byenc_ros.association import Assignment
 
 GT_FORMAT = "byenc-gt/1"
-METHODS = ("bye", "bye-majority", "bye+appearance", "appearance", "bye+clip", "clip")
-DEFAULT_METHOD = "bye+appearance"
-MIN_CLOUD_POINTS = 20
-
-
-@dataclass
-class TrialAssociation:
-    """Vote tallies of a new trial and its instance map."""
-
-    state: AssociationState
-    instance_map: InstanceMap
-    last_stamp_ns: int = 0
-
-
-def associate_trial(
-    model: SceneModel, frames: Iterable[Frame], k: int = 10, map_config: MapConfig = MapConfig()
-) -> TrialAssociation:
-    """Vote every observation of the new trial, frame by frame."""
-    result = TrialAssociation(AssociationState(model.bank.reference_ids),
-                              InstanceMap(replace(map_config, keep_observations=False)))
-    for frame in frames:
-        observations = result.instance_map.integrate(frame)
-        neighbour_ids, _ = model.neighbours([o.points for o in observations], k)
-        for observation, ids in zip(observations, neighbour_ids, strict=True):
-            result.state.add_votes(observation.instance_id, ids)
-        result.last_stamp_ns = frame.stamp_ns
-    return result
-
-
-def usable_clouds(clouds: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
-    """Clouds with enough points for a score provider."""
-    return {i: c for i, c in clouds.items() if len(c) >= MIN_CLOUD_POINTS}
-
-
-def score_matrix(provider_name: str, new_clouds: dict[int, np.ndarray], reference_clouds: dict[int, np.ndarray],
-                 **options: Any) -> ScoreMatrix:
-    """A_other of the named provider ('appearance', 'clip')."""
-    provider = make_score_provider(provider_name, **options)
-    return provider.score_matrix(usable_clouds(new_clouds), usable_clouds(reference_clouds))
-
-
-def majority_assignment(state: AssociationState) -> Assignment:
-    """The paper's BYE-only rule: each new instance takes its majority reference id (may repeat)."""
-    shares = state.probabilities()
-    matches = {new_id: state.majority(new_id) for new_id in state.new_ids}
-    matches = {n: r for n, r in matches.items() if r is not None}
-    return Assignment(
-        new_ids=state.new_ids, reference_ids=state.reference_ids,
-        scores=shares.aligned(np.array(state.new_ids, np.int64), np.array(state.reference_ids, np.int64)),
-        matches=matches, unmatched_new_ids=tuple(n for n in state.new_ids if n not in matches),
-        unmatched_reference_ids=tuple(r for r in state.reference_ids if r not in set(matches.values())),
-    )
-
-
-def assign(
-    method: str,
-    trial: TrialAssociation,
-    reference_clouds: dict[int, np.ndarray],
-    weight: float = 1.0,
-    provider_options: dict[str, Any] | None = None,
-) -> Assignment:
-    """Final assignment of one method: bye (Hungarian on A_BYE), bye-majority, bye+<provider>, <provider>."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
-    state = trial.state
-    if method == "bye":
-        return state.assign()
-    if method == "bye-majority":
-        return majority_assignment(state)
-    provider = method.removeprefix("bye+")
-    other = score_matrix(provider, trial.instance_map.instance_clouds(), reference_clouds,
-                         **(provider_options or {}))
-    if method.startswith("bye+"):
-        return state.assign(other, weight=weight)
-    return AssociationState(state.reference_ids).assign(other)
-
-
-def associations_payload(trial: TrialAssociation, method: str, assignment: Assignment, final: bool = True) -> dict:
-    """The associations payload (msg_schemas/associations.schema.json) of an assignment."""
-    sec, nanosec = divmod(trial.last_stamp_ns, 1_000_000_000)
-    return trial.state.to_payload(sec, nanosec, final=final, method=method, assignment=assignment)
 
 
 def load_gt(path: Path) -> dict:
+    """Read gt.json; ValueError when it is not the byenc-gt format."""
     gt = json.loads(Path(path).read_text())
     if gt.get("format") != GT_FORMAT:
         raise ValueError(f"{path}: format {gt.get('format')!r}, expected {GT_FORMAT!r}")

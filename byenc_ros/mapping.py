@@ -18,6 +18,8 @@ from byenc_ros.frames import Frame, Observation
 
 OBSERVATIONS_FORMAT = "byenc-observations/1"
 MAP_FORMAT = "byenc-instance-map/1"
+INSTANCES_NAME = "instances.npz"
+OBSERVATIONS_NAME = "observations.npz"
 
 
 @dataclass(frozen=True)
@@ -177,13 +179,13 @@ class InstanceMap:
         out_dir = Path(out_dir)
         (out_dir / "instances").mkdir(parents=True, exist_ok=True)
         clouds = self.instance_clouds()
-        save_instance_clouds(out_dir / "instances.npz", clouds, self.observation_counts)
+        save_instance_clouds(out_dir / INSTANCES_NAME, clouds, self.observation_counts)
         for instance_id, cloud in clouds.items():
             pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud[:, :3].astype(np.float64)))
             pcd.colors = o3d.utility.Vector3dVector(cloud[:, 3:6].astype(np.float64))
             o3d.io.write_point_cloud(str(out_dir / "instances" / f"instance_{instance_id}.ply"), pcd)
         if self.config.keep_observations:
-            save_observations(out_dir / "observations.npz", self.observations)
+            save_observations(out_dir / OBSERVATIONS_NAME, self.observations)
 
     def summary_rows(self) -> list[tuple[int, int, int]]:
         """(instance id, observations, fused points) per instance."""

@@ -1,7 +1,8 @@
 """rclpy message builders: numpy arrays -> sensor_msgs / geometry_msgs / visualization_msgs messages.
 
-The only rclpy-specific conversion module; the field layouts come from the pure `conversions`
-builders. Byte payloads go in through array.array('B') (numpy assignment is slow in rclpy).
+The only rclpy-specific conversion module; the messages' fields come from the pure `conversions`
+descriptions (MessageFields) and the `wire` cloud layout. Byte payloads go in through array.array('B')
+(numpy assignment is slow in rclpy).
 """
 
 from __future__ import annotations
@@ -13,22 +14,14 @@ from typing import Any
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Point, PoseStamped
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2, PointField
+from geometry_msgs.msg import Point
+from sensor_msgs.msg import Image, PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from byenc_ros.conversions import (
-    CLOUD_FIELDS,
-    CLOUD_POINT_STEP,
-    camera_info_fields,
-    depth_to_millimetres,
-    image_fields,
-    matrix_to_pose_fields,
-    ns_to_stamp,
-    pack_cloud,
-)
+from byenc_ros.conversions import MessageFields, frame_message_fields, header_fields, image_message_fields
 from byenc_ros.frames import Frame
+from byenc_ros.wire import CLOUD_FIELDS, CLOUD_POINT_STEP, pack_cloud
 
 LABEL_COLOUR = ColorRGBA(r=1.0, g=1.0, b=1.0, a=1.0)
 UNMATCHED_COLOUR = ColorRGBA(r=1.0, g=0.3, b=0.2, a=1.0)
@@ -48,42 +41,25 @@ def byte_array(data: np.ndarray) -> array.array:
     return buffer
 
 
-def header(stamp_ns: int, frame_id: str) -> Header:
-    sec, nanosec = ns_to_stamp(stamp_ns)
-    return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
+def ros_message(spec: MessageFields) -> Any:
+    """MessageFields -> the rclpy message (bytes through array.array('B'), other arrays as lists)."""
+    values = {}
+    for name, value in spec.fields.items():
+        if isinstance(value, MessageFields):
+            value = ros_message(value)
+        elif isinstance(value, np.ndarray):
+            value = byte_array(value) if value.dtype == np.uint8 else value.tolist()
+        values[name] = value
+    return message_class(spec.type_name)(**values)
 
 
 def image_message(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) -> Image:
-    fields = image_fields(pixels, encoding)
-    data = fields.pop("data")
-    message = Image(header=header(stamp_ns, frame_id), **fields)
-    message.data = byte_array(data)
-    return message
-
-
-def camera_info_message(K: np.ndarray, width: int, height: int, stamp_ns: int, frame_id: str) -> CameraInfo:
-    fields = camera_info_fields(K, width, height)
-    return CameraInfo(header=header(stamp_ns, frame_id), **{**fields, "d": fields["d"].tolist()})
-
-
-def pose_message(T_world_cam: np.ndarray, stamp_ns: int, frame_id: str) -> PoseStamped:
-    (x, y, z), (qx, qy, qz, qw) = matrix_to_pose_fields(T_world_cam)
-    message = PoseStamped(header=header(stamp_ns, frame_id))
-    message.pose.position.x, message.pose.position.y, message.pose.position.z = x, y, z
-    message.pose.orientation.x, message.pose.orientation.y = qx, qy
-    message.pose.orientation.z, message.pose.orientation.w = qz, qw
-    return message
+    return ros_message(image_message_fields(pixels, encoding, stamp_ns, frame_id))
 
 
 def frame_messages(frame: Frame, camera_frame: str, world_frame: str) -> dict[str, Any]:
     """Frame -> the five contract messages (synchroniser key -> message), as a camera driver sends them."""
-    return {
-        "color": image_message(frame.rgb, "rgb8", frame.stamp_ns, camera_frame),
-        "depth": image_message(depth_to_millimetres(frame.depth_m), "16UC1", frame.stamp_ns, camera_frame),
-        "instances": image_message(frame.instances.astype(np.uint16), "16UC1", frame.stamp_ns, camera_frame),
-        "camera_info": camera_info_message(frame.K, frame.width, frame.height, frame.stamp_ns, camera_frame),
-        "pose": pose_message(frame.T_world_cam, frame.stamp_ns, world_frame),
-    }
+    return {key: ros_message(spec) for key, spec in frame_message_fields(frame, camera_frame, world_frame).items()}
 
 
 def cloud_message(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray, stamp_ns: int,
@@ -91,7 +67,7 @@ def cloud_message(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray, st
     """Unordered PointCloud2 with fields x, y, z, rgb (packed) and instance_id (uint32)."""
     count = len(xyz)
     message = PointCloud2(
-        header=header(stamp_ns, frame_id), height=1, width=count, is_bigendian=False,
+        header=ros_message(header_fields(stamp_ns, frame_id)), height=1, width=count, is_bigendian=False,
         point_step=CLOUD_POINT_STEP, row_step=CLOUD_POINT_STEP * count, is_dense=True,
         fields=[PointField(name=name, offset=offset, datatype=datatype, count=n)
                 for name, offset, datatype, n in CLOUD_FIELDS],

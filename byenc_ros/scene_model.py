@@ -1,107 +1,58 @@
-"""A trained scene model directory: encoder checkpoint + memory bank + reference instance map.
-
-`train_scene_model` turns reference-trial frames into MODEL_DIR (map -> observations -> encoder ->
-bank); `SceneModel.load` reads it back in one call for the evaluator and the live encoder node.
+"""A trained scene model directory (MODEL_DIR), read back in one call by the evaluator and the live nodes.
 
 MODEL_DIR layout: encoder.pt, bank.npz, map/ (instances.npz, observations.npz, instances/*.ply,
 instance_map.png), train_config.yaml (the configuration used), train_log.csv, loss_curve.png,
-training_summary.json.
+training_summary.json; `byenc_ros.scene_training` writes it.
 """
 
 from __future__ import annotations
 
-import json
-import time
-from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from byenc_ros.bank import MemoryBank
-from byenc_ros.checkpoint import EmbeddingModel
-from byenc_ros.frames import Frame
-from byenc_ros.mapping import InstanceMap, MapConfig, draw_top_down, load_instance_clouds
-from byenc_ros.training import CHECKPOINT_NAME, TrainConfig, train_encoder
+from byenc_ros.checkpoint import CHECKPOINT_NAME, EmbeddingModel
+from byenc_ros.mapping import INSTANCES_NAME, load_instance_clouds
 
 BANK_NAME = "bank.npz"
 MAP_DIR = "map"
-CONFIG_NAME = "train_config.yaml"
-SUMMARY_NAME = "training_summary.json"
-BANK_BATCH = 256
 
 
-@dataclass
-class TrainingSummary:
-    """What `train_scene_model` did, written as training_summary.json."""
+@dataclass(frozen=True)
+class ReferenceScene:
+    """What association needs of the reference trial: the memory bank (ids, centroids) and instance clouds."""
 
-    arch: str
-    instances: int
-    observations: int
-    frames: int
-    best_iteration: int
-    best_val_loss: float
-    iterations: int
-    map_s: float
-    train_s: float
-    bank_s: float
-    device: str
+    bank: MemoryBank
+    clouds: dict[int, np.ndarray]
+
+    @classmethod
+    def load(cls, model_dir: Path, expected_dim: int | None = None) -> ReferenceScene:
+        """bank.npz and map/instances.npz of MODEL_DIR; BankError / ValueError / OSError name the file."""
+        model_dir = Path(model_dir)
+        bank = MemoryBank.load(model_dir / BANK_NAME, expected_dim=expected_dim)
+        clouds, _ = load_instance_clouds(model_dir / MAP_DIR / INSTANCES_NAME)
+        return cls(bank, clouds)
 
 
 class SceneModel:
     """Encoder + memory bank + reference instance clouds of one scene."""
 
-    def __init__(self, embedding: EmbeddingModel, bank: MemoryBank, reference_clouds: dict[int, np.ndarray]):
+    def __init__(self, embedding: EmbeddingModel, reference: ReferenceScene):
         self.embedding = embedding
-        self.bank = bank
-        self.reference_clouds = reference_clouds
+        self.bank = reference.bank
+        self.reference_clouds = reference.clouds
 
     @classmethod
     def load(cls, model_dir: Path, device: str = "auto") -> SceneModel:
         """Load MODEL_DIR; CheckpointError / BankError name the file that is wrong."""
         model_dir = Path(model_dir)
         embedding = EmbeddingModel.load(model_dir / CHECKPOINT_NAME, device=device)
-        bank = MemoryBank.load(model_dir / BANK_NAME, expected_dim=embedding.embed_dim)
-        clouds, _ = load_instance_clouds(model_dir / MAP_DIR / "instances.npz")
-        return cls(embedding, bank, clouds)
+        return cls(embedding, ReferenceScene.load(model_dir, expected_dim=embedding.embed_dim))
 
     def neighbours(self, points_list: list[np.ndarray], k: int) -> tuple[np.ndarray, np.ndarray]:
         """Embed (N_i, 6) centred observations as one batch; the k nearest bank entries (ids, distances)."""
         if not points_list:
             return np.zeros((0, k), np.int64), np.zeros((0, k), np.float32)
         return self.bank.query(self.embedding.embed(points_list, batch_size=max(1, len(points_list))), k)
-
-
-def train_scene_model(
-    frames: Iterable[Frame], out_dir: Path, config: TrainConfig, map_config: MapConfig = MapConfig()
-) -> TrainingSummary:
-    """Reference trial -> MODEL_DIR (see the module docstring)."""
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    instance_map = InstanceMap(map_config).integrate_all(frames)
-    if len(instance_map.instance_ids) < 2:
-        raise ValueError(f"the reference trial shows {len(instance_map.instance_ids)} instance(s); need >= 2")
-    instance_map.save(out_dir / MAP_DIR)
-    draw_top_down(instance_map.instance_clouds(), out_dir / MAP_DIR / "instance_map.png", "reference map")
-    map_s = time.perf_counter() - started
-    (out_dir / CONFIG_NAME).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))
-
-    observations = instance_map.observations
-    points = [o.points for o in observations]
-    labels = np.array([o.instance_id for o in observations], np.int64)
-    result = train_encoder(points, labels, config, out_dir)
-
-    started = time.perf_counter()
-    embedding = EmbeddingModel.load(result.checkpoint_path, device=config.device)
-    bank = MemoryBank(embedding.embed(points, batch_size=BANK_BATCH), labels, instance_map.centroids())
-    bank.save(out_dir / BANK_NAME)
-    summary = TrainingSummary(
-        arch=config.arch, instances=len(instance_map.instance_ids), observations=len(observations),
-        frames=instance_map.frames_integrated, best_iteration=result.best_iteration,
-        best_val_loss=float(result.best_val_loss), iterations=result.iterations, map_s=map_s,
-        train_s=result.elapsed_s, bank_s=time.perf_counter() - started, device=result.device,
-    )
-    (out_dir / SUMMARY_NAME).write_text(json.dumps(asdict(summary), indent=2))
-    return summary

@@ -25,11 +25,10 @@ from matplotlib.figure import Figure
 from torch import nn
 from tqdm import tqdm
 
-from byenc_ros.checkpoint import EncoderCheckpoint, resolve_device
+from byenc_ros.checkpoint import CHECKPOINT_NAME, EncoderCheckpoint, resolve_device
 from byenc_ros.encoders import ProjectionHead, build_encoder
 from byenc_ros.preprocess import augment, preprocess_batch
 
-CHECKPOINT_NAME = "encoder.pt"
 LOG_NAME = "train_log.csv"
 PLOT_NAME = "loss_curve.png"
 

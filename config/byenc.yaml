@@ -1,94 +1,96 @@
 # Parameters of the live nodes (mapper, encoder, association; `pipeline` runs all three with these names).
 # ros2 run byenc_ros mapper --ros-args --params-file config/byenc.yaml [-p name:=value ...]
-# Read once at start (read-only). Each comment is the parameter's description (ros2 param describe).
+# Read once at start (read-only); a value outside its range stops the node with a line naming it. Each comment
+# is the parameter's description (ros2 param describe). Topic names are relative: camera/pose is /camera/pose in
+# the root namespace and /robot1/camera/pose with `--ros-args -r __ns:=/robot1`.
 
 /**/mapper:
   ros__parameters:
     # input Image topic (color)
-    color_topic: "/camera/color/image_raw"
+    color_topic: "camera/color/image_raw"
     # input Image topic (depth)
-    depth_topic: "/camera/depth/image_raw"
+    depth_topic: "camera/depth/image_raw"
     # input Image topic (instances)
-    instances_topic: "/camera/instances/image_raw"
+    instances_topic: "camera/instances/image_raw"
     # input CameraInfo topic (camera_info)
-    camera_info_topic: "/camera/color/camera_info"
+    camera_info_topic: "camera/color/camera_info"
     # input PoseStamped topic (pose)
-    pose_topic: "/camera/pose"
+    pose_topic: "camera/pose"
     # output: per-frame partial observations (camera frame)
-    observations_topic: "/byenc/observations"
+    observations_topic: "byenc/observations"
     # output: fused instance clouds (world frame), latched
-    instance_map_topic: "/byenc/instances"
-    # history depth of the sensor-data QoS input subscriptions
+    instance_map_topic: "byenc/instances"
+    # history depth of the sensor-data QoS input subscriptions (range [1, 1000])
     input_qos_depth: 10
-    # history depth of the reliable /byenc/observations publisher
+    # history depth of the reliable observations publisher (range [1, 1000])
     output_qos_depth: 50
-    # approximate-time sync: largest stamp difference within one frame [s]
+    # approximate-time sync: largest stamp difference within one frame [s] (range [0.0, 1.0])
     sync_slop_s: 0.02
-    # messages per input topic kept while waiting for the frame's other topics
+    # messages per input topic kept while waiting for the frame's other topics (range [1, 10000])
     sync_queue_size: 30
-    # valid depth points a mask needs to become an observation
+    # valid depth points a mask needs to become an observation (range [1, 1000000])
     min_points: 50
-    # nearest depth used [m]
+    # nearest depth used [m] (range [0.0, 100.0])
     depth_min_m: 0.1
-    # farthest depth used [m]
+    # farthest depth used [m] (range [0.0, 100.0])
     depth_max_m: 6.0
-    # voxel size of the fused instance clouds [m]
+    # voxel size of the fused instance clouds [m] (range [0.001, 1.0])
     voxel_size_m: 0.01
-    # seconds between /byenc/instances updates (only when the map changed)
+    # seconds between instance map updates (only when the map changed) (range [0.01, 3600.0])
     instance_map_period_s: 1.0
-    # frame id of /byenc/instances (the frame of the camera poses)
+    # frame id of the instance map (the frame of the camera poses)
     world_frame: "map"
-    # frame id of /byenc/observations when the colour image has none
+    # frame id of the observations when the colour image has none
     camera_frame: "camera_color_optical_frame"
-    # bad-input warnings of one kind are shown at most once per this period [s]
+    # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
     warning_period_s: 5.0
 
 /**/encoder:
   ros__parameters:
     # trained scene model directory written by `trainer` (checkpoint + memory bank)
     model_dir: ""
-    # memory-bank neighbours per observation
+    # memory-bank neighbours per observation (range [1, 1000])
     k: 10
-    # torch device: auto (CUDA when available), cpu or cuda
+    # torch device: auto (CUDA when available), cpu, cuda or cuda:N
     device: "auto"
-    # torch CPU threads (0: torch's default, one per core); one frame's batch is small, and on a busy CPU more threads were 10x slower (190 vs 15 ms per frame, 2 cores)
+    # torch CPU threads (0: torch's default, one per core); one frame's batch is small, and on a busy CPU more threads were 10x slower (190 vs 15 ms per frame, 2 cores) (range [0, 256])
     torch_threads: 1
     # input: per-frame partial observations
-    observations_topic: "/byenc/observations"
+    observations_topic: "byenc/observations"
     # output: per-frame neighbour reference ids and distances (JSON)
-    votes_topic: "/byenc/votes"
-    # history depth of the reliable input and output
+    votes_topic: "byenc/votes"
+    # history depth of the reliable input and output (range [1, 1000])
     qos_depth: 50
-    # bad-input warnings of one kind are shown at most once per this period [s]
+    # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
     warning_period_s: 5.0
 
 /**/association:
   ros__parameters:
     # trained scene model directory written by `trainer` (reference ids, centroids, clouds)
     model_dir: ""
-    # bye (Hungarian on vote shares) or bye+<provider>: A = A_BYE + weight * A_other with A_other from the fused instance clouds; providers: appearance, clip
+    # bye (Hungarian on vote shares), bye-majority (majority vote), bye+<provider> (A = A_BYE + weight * A_other with A_other from the fused instance clouds) or <provider> alone (one of: bye, bye-majority, bye+appearance, bye+clip, appearance, clip)
     method: "bye+appearance"
-    # w in A = A_BYE + w * A_other
+    # w in A = A_BYE + w * A_other (range [0.0, 1000.0])
     weight: 1.0
-    # open_clip weights on disk, for method bye+clip
+    # open_clip weights on disk, for the clip methods
     clip_weights: ""
     # input: per-frame votes (JSON)
-    votes_topic: "/byenc/votes"
+    votes_topic: "byenc/votes"
     # input: fused instance clouds of the new trial (world frame)
-    instance_map_topic: "/byenc/instances"
+    instance_map_topic: "byenc/instances"
     # output: associations payload (JSON), reliable + transient local
-    associations_topic: "/byenc/associations"
+    associations_topic: "byenc/associations"
     # output: MarkerArray, a label per new object and a line to its reference object's old position
-    markers_topic: "/byenc/association_markers"
+    markers_topic: "byenc/association_markers"
     # std_srvs/Trigger service that publishes the final assignment
-    finalize_service: "/byenc/finalize"
-    # most running (final: false) updates per second; sent when votes or the instance map changed
+    finalize_service: "byenc/finalize"
+    # most running (final: false) updates per second; sent when votes or the instance map changed (range [0.1, 1000.0])
     publish_rate_hz: 20.0
-    # publish the final assignment after this long without votes [s]
+    # publish the final assignment after this long without votes [s] (range [0.1, 86400.0])
     idle_timeout_s: 5.0
     # frame id of the markers
     world_frame: "map"
-    # history depth of the reliable votes subscription
+    # history depth of the reliable votes subscription (range [1, 1000])
     qos_depth: 50
-    # bad-input warnings of one kind are shown at most once per this period [s]
+    # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
     warning_period_s: 5.0

@@ -20,11 +20,13 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # synthetic_shapes
+
+from synthetic_shapes import make_scene  # noqa: E402
 
 from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
 from byenc_ros.encoders import build_encoder  # noqa: E402
 from byenc_ros.preprocess import preprocess_batch  # noqa: E402
-from byenc_ros.synthetic_shapes import make_scene  # noqa: E402
 
 
 def time_per_sample(function, clouds: list[np.ndarray], batch: int, repeats: int) -> float:

@@ -44,8 +44,8 @@ from byenc_ros.bag_io import TrialReader, iter_bag_messages  # noqa: E402
 from byenc_ros.conversions import stamp_to_ns  # noqa: E402
 from byenc_ros.nodes.common import latched_qos, reliable_qos, use_fastdds_profile  # noqa: E402
 from byenc_ros.resources import resource_path  # noqa: E402
-from byenc_ros.scene_model import train_scene_model  # noqa: E402
-from byenc_ros.simulator import simulate  # noqa: E402
+from byenc_ros.scene_training import train_scene_model  # noqa: E402
+from byenc_ros.sim.simulator import simulate  # noqa: E402
 from byenc_ros.training import TrainConfig  # noqa: E402
 
 MODES = {"pipeline": ["byenc_ros.nodes.pipeline"],

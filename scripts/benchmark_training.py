@@ -30,11 +30,13 @@ from scipy.optimize import linear_sum_assignment
 from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # synthetic_shapes
+
+from synthetic_shapes import make_scene, views_of  # noqa: E402
 
 from byenc_ros.bag_io import TrialReader  # noqa: E402
 from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
 from byenc_ros.mapping import InstanceMap  # noqa: E402
-from byenc_ros.synthetic_shapes import make_scene, views_of  # noqa: E402
 from byenc_ros.training import TrainConfig, train_encoder  # noqa: E402
 
 

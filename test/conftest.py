@@ -1,26 +1,18 @@
-"""Shared fixtures: synthetic frames of a known scene (boxes seen by a pinhole camera)."""
+"""Shared fixtures: synthetic frames of a known scene (boxes seen by a pinhole camera), one colcon build."""
 
 from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from byenc_ros.frames import Frame
 
+REPO = Path(__file__).resolve().parents[1]
 STAMP0_NS = 1_700_000_000_000_000_000
-
-
-def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """Pose of a camera optical frame (z forward, y down) at eye looking at target; world z is up."""
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], axis=1)
-    T[:3, 3] = eye
-    return T
 
 
 def plane_frame(index: int, width: int = 64, height: int = 48, seed: int = 0) -> Frame:
@@ -40,3 +32,16 @@ def plane_frame(index: int, width: int = 64, height: int = 48, seed: int = 0) ->
 @pytest.fixture
 def plane_frames() -> list[Frame]:
     return [plane_frame(i) for i in range(4)]
+
+
+@pytest.fixture(scope="session")
+def colcon_install(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`colcon build` of this checkout, once per test session; returns the install base (source its setup.bash).
+    Its parent holds the build base `build/` and the log base `log/`."""
+    work = tmp_path_factory.mktemp("colcon")
+    colcon = Path(sys.executable).with_name("colcon")
+    result = subprocess.run([str(colcon), "--log-base", str(work / "log"), "build", "--base-paths", str(REPO),
+                             "--build-base", str(work / "build"), "--install-base", str(work / "install")],
+                            cwd=work, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, f"colcon build failed:\n{result.stdout}\n{result.stderr}"
+    return work / "install"

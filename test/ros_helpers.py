@@ -22,11 +22,10 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
 from byenc_ros.bank import MemoryBank
-from byenc_ros.checkpoint import EncoderCheckpoint
+from byenc_ros.checkpoint import CHECKPOINT_NAME, EncoderCheckpoint
 from byenc_ros.encoders import ProjectionHead, build_encoder
-from byenc_ros.mapping import save_instance_clouds
+from byenc_ros.mapping import INSTANCES_NAME, save_instance_clouds
 from byenc_ros.scene_model import BANK_NAME, MAP_DIR
-from byenc_ros.training import CHECKPOINT_NAME
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -43,15 +42,6 @@ def ros_environment(offset: int, source_tree: bool = True) -> dict[str, str]:
         env.pop("PYTHONPATH", None)
         env.pop("AMENT_PREFIX_PATH", None)
     return env
-
-
-def colcon_install(work: Path) -> Path:
-    """`colcon build` of this checkout into work/; returns the install base (source its setup.bash)."""
-    colcon = Path(sys.executable).with_name("colcon")
-    subprocess.run([str(colcon), "--log-base", str(work / "log"), "build", "--base-paths", str(REPO),
-                    "--build-base", str(work / "build"), "--install-base", str(work / "install")],
-                   cwd=work, check=True, capture_output=True, text=True, timeout=300)
-    return work / "install"
 
 
 def installed(install: Path, executable: str, *args: str) -> list[str]:
@@ -187,5 +177,5 @@ def untrained_model_dir(out: Path, reference_ids: Sequence[int], entries_per_id:
     clouds = {i: np.hstack([c + rng.uniform(-0.05, 0.05, (200, 3)), rng.uniform(0, 1, (200, 3))]).astype(np.float32)
               for i, c in centres.items()}
     (out / MAP_DIR).mkdir(exist_ok=True)
-    save_instance_clouds(out / MAP_DIR / "instances.npz", clouds, {i: entries_per_id for i in clouds})
+    save_instance_clouds(out / MAP_DIR / INSTANCES_NAME, clouds, {i: entries_per_id for i in clouds})
     return out

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from byenc_ros.association import AssociationState, ScoreMatrix
-from byenc_ros.schemas import PayloadError, validate
+from byenc_ros.wire import PayloadError, associations_payload, validate
 
 
 def test_tally_probabilities_and_majority() -> None:
@@ -153,7 +153,8 @@ def test_assignment_and_payload_do_not_depend_on_vote_order() -> None:
         first.add_votes(new_id, neighbours)
     for new_id, neighbours in reversed(votes):
         second.add_votes(new_id, neighbours)
-    assert first.to_payload(1, 2, final=True, method="bye") == second.to_payload(1, 2, final=True, method="bye")
+    assert (associations_payload(first, 1, 2, final=True, method="bye")
+            == associations_payload(second, 1, 2, final=True, method="bye"))
 
 
 def test_payload_follows_the_schema_and_round_trips_as_json() -> None:
@@ -162,7 +163,7 @@ def test_payload_follows_the_schema_and_round_trips_as_json() -> None:
     state.add_votes(10, [1] * 10)
     state.add_votes(11, [2] * 10)
     state.add_votes(12, [2] * 6 + [1] * 4)
-    payload = state.to_payload(1_700_000_000, 500, final=False, method="bye")
+    payload = associations_payload(state, 1_700_000_000, 500, final=False, method="bye")
     validate(payload, "associations")
     assert json.loads(json.dumps(payload)) == payload
     assert payload["schema"] == "byenc_ros/associations/1"
@@ -180,7 +181,7 @@ def test_payload_follows_the_schema_and_round_trips_as_json() -> None:
     assert objects[11]["reference_id"] == 2
     assert objects[12]["reference_id"] == 3 and objects[12]["majority_id"] == 2
     assert payload["unmatched_reference_ids"] == []
-    unmatched = state.to_payload(3, 0, final=True, method="bye", assignment=state.assign(min_score=0.5))
+    unmatched = associations_payload(state, 3, 0, final=True, method="bye", assignment=state.assign(min_score=0.5))
     validate(unmatched, "associations")
     assert {o["new_id"]: o["reference_id"] for o in unmatched["objects"]} == {10: 1, 11: 2, 12: None}
     assert unmatched["unmatched_reference_ids"] == [3]
@@ -189,7 +190,7 @@ def test_payload_follows_the_schema_and_round_trips_as_json() -> None:
 def test_payload_of_appearance_only_rows_follows_the_schema() -> None:
     state = AssociationState([1, 2])
     appearance = ScoreMatrix(np.array([7]), np.array([1, 2]), np.array([[0.4, 0.6]]))
-    payload = state.to_payload(0, 0, final=True, method="appearance", assignment=state.assign(appearance))
+    payload = associations_payload(state, 0, 0, final=True, method="appearance", assignment=state.assign(appearance))
     validate(payload, "associations")
     assert payload["objects"] == [
         {
@@ -220,7 +221,7 @@ def test_payload_of_appearance_only_rows_follows_the_schema() -> None:
 def test_invalid_payloads_fail_validation(corrupt) -> None:
     state = AssociationState([1, 2])
     state.add_votes(10, [1, 2, 1])
-    payload = state.to_payload(5, 6, final=True, method="bye")
+    payload = associations_payload(state, 5, 6, final=True, method="bye")
     validate(payload, "associations")
     corrupt(payload)
     with pytest.raises(PayloadError, match="invalid associations payload"):
@@ -231,13 +232,13 @@ def test_payload_rejects_bad_stamps_and_foreign_assignments() -> None:
     state = AssociationState([1, 2])
     state.add_votes(10, [1])
     with pytest.raises(ValueError, match="invalid stamp"):
-        state.to_payload(1, 1_000_000_000, final=False, method="bye")
+        associations_payload(state, 1, 1_000_000_000, final=False, method="bye")
     with pytest.raises(ValueError, match="integers"):
-        state.to_payload(1.5, 0, final=False, method="bye")
+        associations_payload(state, 1.5, 0, final=False, method="bye")
     other = AssociationState([1, 2, 3])
     other.add_votes(10, [3])
     with pytest.raises(ValueError, match="other reference ids"):
-        state.to_payload(1, 0, final=False, method="bye", assignment=other.assign())
+        associations_payload(state, 1, 0, final=False, method="bye", assignment=other.assign())
 
 
 def test_score_matrix_checks_its_shape_and_ids() -> None:

@@ -7,8 +7,6 @@ import pytest
 from rosbags.typesys import Stores, get_typestore
 
 from byenc_ros.conversions import (
-    CLOUD_FIELDS,
-    CLOUD_POINT_STEP,
     IMAGE_ENCODINGS,
     ConversionError,
     depth_from_image,
@@ -18,12 +16,11 @@ from byenc_ros.conversions import (
     instances_from_image,
     intrinsics_from_camera_info,
     matrix_to_pose_fields,
-    pack_cloud,
     pose_to_matrix,
     quaternion_to_rotation,
     rgb_from_image,
-    unpack_cloud,
 )
+from byenc_ros.wire import CLOUD_FIELDS, CLOUD_POINT_STEP, pack_cloud, unpack_cloud
 
 TYPES = get_typestore(Stores.ROS2_JAZZY).types
 Header = TYPES["std_msgs/msg/Header"]

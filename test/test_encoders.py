@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 from scipy.spatial import cKDTree
+from synthetic_shapes import make_scene
 
 from byenc_ros.checkpoint import CheckpointError, EmbeddingModel, EncoderCheckpoint
 from byenc_ros.encoders import DGCNN, EdgeConv, PointNet, ProjectionHead, build_encoder, knn_indices
 from byenc_ros.preprocess import augment, preprocess_batch, preprocess_points
-from byenc_ros.synthetic_shapes import make_scene
 
 
 def random_cloud(count: int, seed: int = 0) -> np.ndarray:

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import pytest
 import yaml
-from ros_helpers import NodeProcess, Probe, colcon_install, environment, installed, ros_environment, stop_all
+from ros_helpers import NodeProcess, Probe, environment, installed, ros_environment, stop_all
 
 from byenc_ros.cli import evaluate, trainer
-from byenc_ros.simulator import simulate
+from byenc_ros.sim.simulator import simulate
 
 pytestmark = pytest.mark.slow
 
@@ -27,11 +27,6 @@ TINY_TRAINING = {"arch": "pointnet", "encoder": {"point_widths": [32, 64, 128], 
                  "device": "cpu", "num_threads": 2}
 IDLE_TIMEOUT_S = 5.0  # a final message mid-replay would need a 5 s stall
 STARTUP_TIMEOUT_S = 90.0
-
-
-@pytest.fixture(scope="module")
-def install(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return colcon_install(tmp_path_factory.mktemp("colcon"))
 
 
 @pytest.fixture(scope="module")
@@ -121,10 +116,10 @@ def run_live(install: Path, model: Path, scene: Path, work: Path, executables: l
 
 @pytest.fixture(scope="module", params=[("separate", ["mapper", "encoder", "association"]),
                                         ("pipeline", ["pipeline"])], ids=lambda p: p[0])
-def live(request: pytest.FixtureRequest, install: Path, model: Path, scene: Path, offline: dict,
+def live(request: pytest.FixtureRequest, colcon_install: Path, model: Path, scene: Path, offline: dict,
          tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveRun]:
     name, executables = request.param
-    yield run_live(install, model, scene, tmp_path_factory.mktemp(name), executables,
+    yield run_live(colcon_install, model, scene, tmp_path_factory.mktemp(name), executables,
                    offset=29 if name == "separate" else 41)
 
 

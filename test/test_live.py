@@ -15,22 +15,20 @@ from byenc_ros.conversions import (
     instances_from_image,
     rgb_from_image,
     stamp_to_ns,
-    unpack_cloud,
 )
-from byenc_ros.live import (
-    WarningThrottle,
-    clouds_from_instances,
-    frame_problems,
-    instances_cloud,
-    observation_cloud,
-    observations_from_cloud,
-    problem_kind,
-)
+from byenc_ros.live import WarningThrottle, frame_problems, problem_kind
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes import association_node, encoder_node, mapper_node
 from byenc_ros.resources import resource_path
 from byenc_ros.ros_messages import association_markers, cloud_message, frame_messages, image_message, message_class
 from byenc_ros.sync import FRAME_KEYS
+from byenc_ros.wire import (
+    clouds_from_instances,
+    instances_cloud,
+    observation_cloud,
+    observations_from_cloud,
+    unpack_cloud,
+)
 
 
 def test_throttle_holds_back_repeats_of_a_kind_and_counts_them():
@@ -137,6 +135,7 @@ def test_params_file_lists_every_node_parameter_with_its_default():
                         ("association", association_node.PARAMETERS)):
         values = config[f"/**/{name}"]["ros__parameters"]
         assert set(values) == set(table), name
-        for parameter, (default, description) in table.items():
-            assert values[parameter] == default and type(values[parameter]) is type(default), parameter
-            assert description
+        for parameter, spec in table.items():
+            assert values[parameter] == spec.default and type(values[parameter]) is type(spec.default), parameter
+            assert spec.description
+            assert spec.checked(values[parameter]) == spec.default  # within its range / choices

@@ -81,7 +81,7 @@ def test_build_map_command_writes_map_table_and_png(tmp_path: Path, capsys):
 
 def test_simulated_trials_map_every_gt_object_within_5_cm(tmp_path: Path):
     from byenc_ros.bag_io import read_trial
-    from byenc_ros.simulator import simulate
+    from byenc_ros.sim.simulator import simulate
 
     gt = simulate(tmp_path, seed=3, frames=40, width=320, height=240).ground_truth
     assert len(gt["objects"]) >= 10

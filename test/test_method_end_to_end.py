@@ -14,8 +14,8 @@ from byenc_ros.cli.evaluate import main as evaluate_main
 from byenc_ros.cli.trainer import main as trainer_main
 from byenc_ros.mapping import load_observations
 from byenc_ros.scene_model import SceneModel
-from byenc_ros.schemas import load_schema
-from byenc_ros.simulator import Realism, simulate
+from byenc_ros.sim.simulator import Realism, simulate
+from byenc_ros.wire import load_schema
 
 TINY_TRAINING = {"arch": "pointnet", "num_points": 128, "batch_size": 32, "max_iterations": 120, "val_every": 20,
                  "progress": False, "seed": 0}

@@ -31,14 +31,13 @@ from visualization_msgs.msg import MarkerArray
 
 from byenc_ros.bank import MemoryBank
 from byenc_ros.conversions import stamp_to_ns
-from byenc_ros.live import instances_cloud, observation_cloud
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes.common import latched_qos, reliable_qos
 from byenc_ros.nodes.mapper_node import MESSAGE_TYPES
 from byenc_ros.ros_messages import cloud_message, frame_messages, image_message
 from byenc_ros.scene_model import BANK_NAME
-from byenc_ros.schemas import votes_payload
 from byenc_ros.sync import FRAME_KEYS
+from byenc_ros.wire import instances_cloud, observation_cloud, votes_payload
 
 CAMERA_TOPICS = {"color": "/camera/color/image_raw", "depth": "/camera/depth/image_raw",
                  "instances": "/camera/instances/image_raw", "camera_info": "/camera/color/camera_info",
@@ -349,6 +348,13 @@ def test_finalize_service_publishes_the_final_assignment_and_markers(association
     ("encoder_node", [], "encoder: parameter model_dir is not set"),
     ("encoder_node", ["model_dir:=/nonexistent/model"], "encoder: cannot load model_dir /nonexistent/model"),
     ("association_node", ["model_dir:=MODEL", "method:=bye+nothing"], "method 'bye+nothing' is not one of bye,"),
+    ("association_node", ["model_dir:=MODEL", "publish_rate_hz:=0"],
+     "association: parameter publish_rate_hz 0 is outside its range [0.1, 1000.0]"),
+    ("encoder_node", ["model_dir:=MODEL", "k:=-3"], "encoder: parameter k -3 is outside its range [1, 1000]"),
+    ("mapper_node", ["input_qos_depth:=0"], "mapper: parameter input_qos_depth 0 is outside its range [1, 1000]"),
+    ("mapper_node", ["sync_slop_s:=fast"], "mapper: parameter sync_slop_s 'fast' is a str, expected a float"),
+    ("association_node", ["model_dir:=MODEL", "method:=bye+clip", "clip_weights:=/nonexistent/clip.bin"],
+     "CLIP checkpoint /nonexistent/clip.bin does not exist"),
 ])
 def test_a_node_that_cannot_start_says_why_and_exits_1(module: str, parameters: list[str], text: str,
                                                        model_dir: Path, ros_env: dict[str, str]):
@@ -356,4 +362,6 @@ def test_a_node_that_cannot_start_says_why_and_exits_1(module: str, parameters: 
     result = subprocess.run(python_module(f"byenc_ros.nodes.{module}", *arguments), env=ros_env,
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 1
-    assert text in result.stderr + result.stdout
+    output = result.stderr + result.stdout
+    assert text in output
+    assert "Traceback" not in output and len([line for line in output.splitlines() if "FATAL" in line]) == 1, output

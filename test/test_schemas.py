@@ -14,7 +14,7 @@ import pytest
 
 from byenc_ros.association import AssociationState
 from byenc_ros.bank import MemoryBank
-from byenc_ros.schemas import PayloadError, load_schema, parse_votes, validate, votes_payload
+from byenc_ros.wire import PayloadError, load_schema, parse_votes, validate, votes_payload
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -35,8 +35,8 @@ def test_load_schema_from_an_installed_prefix(tmp_path: Path) -> None:
     env = {key: value for key, value in os.environ.items() if key != "AMENT_PREFIX_PATH"}
     env["PYTHONPATH"] = str(site)
     script = (
-        "from byenc_ros import schemas; "
-        "print(schemas.schema_path('votes')); print(schemas.load_schema('votes')['title'])"
+        "from byenc_ros import wire; "
+        "print(wire.schema_path('votes')); print(wire.load_schema('votes')['title'])"
     )
     result = subprocess.run(
         [sys.executable, "-c", script], env=env, cwd=tmp_path, capture_output=True, text=True, timeout=60

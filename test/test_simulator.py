@@ -12,8 +12,9 @@ from scipy import ndimage
 
 from byenc_ros.bag_io import read_trial
 from byenc_ros.cli.simulate import main as simulate_main
-from byenc_ros.sim_scene import PALETTE, RANDOM_URDF_COUNT, generate_scene, random_urdf_asset, world_vertices
-from byenc_ros.simulator import GT_FORMAT, MIN_SEEN_PIXELS, TRIALS, Realism, SceneSimulator, SimConfig, simulate
+from byenc_ros.evaluation import GT_FORMAT
+from byenc_ros.sim.scene import PALETTE, RANDOM_URDF_COUNT, generate_scene, random_urdf_asset, world_vertices
+from byenc_ros.sim.simulator import MIN_SEEN_PIXELS, TRIALS, Realism, SceneSimulator, SimConfig, simulate
 
 SMALL = {"frames": 16, "width": 200, "height": 150, "num_objects": 12}
 GT_TAGS = {"near_duplicate", "thin", "occluded"}

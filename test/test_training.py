@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from synthetic_shapes import make_scene, views_of
 
 from byenc_ros.checkpoint import EmbeddingModel, EncoderCheckpoint
 from byenc_ros.preprocess import preprocess_batch
-from byenc_ros.synthetic_shapes import make_scene, views_of
 from byenc_ros.training import (
     PairSampler,
     TrainConfig,

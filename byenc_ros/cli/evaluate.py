@@ -11,20 +11,12 @@ from byenc_ros.bag_io import BagError, TrialReader
 from byenc_ros.bank import BankError
 from byenc_ros.checkpoint import CheckpointError
 from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, topics_from_args
-from byenc_ros.evaluation import (
-    DEFAULT_METHOD,
-    METHODS,
-    assign,
-    associate_trial,
-    associations_payload,
-    draw_success_chart,
-    load_gt,
-    success,
-    success_table,
-)
+from byenc_ros.evaluation import draw_success_chart, load_gt, success, success_table
+from byenc_ros.methods import DEFAULT_METHOD, METHODS
+from byenc_ros.offline import assign, associate_trial, trial_payload
 from byenc_ros.scene_model import SceneModel
-from byenc_ros.schemas import validate
 from byenc_ros.scores import ScoreProviderError
+from byenc_ros.wire import validate
 
 GT_METHODS = ("bye-majority", "bye", "bye+appearance", "appearance")
 
@@ -49,7 +41,6 @@ def main(argv: list[str] | None = None) -> int:
     add_trial_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
-    options = {"clip": {"weights": args.clip_weights}} if args.clip_weights else {}
     try:
         gt = load_gt(args.gt) if args.gt else None
         reports, payload = [], None
@@ -65,16 +56,15 @@ def main(argv: list[str] | None = None) -> int:
                 model_free = not method.startswith("bye")
                 if model_free and method in reported_model_free:
                     continue
-                assignment = assign(method, trial, model.reference_clouds, args.weight,
-                                    options.get(method.removeprefix("bye+")))
+                assignment = assign(method, trial, model.reference_clouds, args.weight, args.clip_weights)
                 if n == 0 and method == args.method:
-                    payload = associations_payload(trial, method, assignment)
+                    payload = trial_payload(trial, method, assignment)
                 if gt and method in args.methods:
                     name = method if model_free else f"{label} {method}"
                     reports.append(success(gt, assignment, name))
                     if model_free:
                         reported_model_free.add(method)
-            print(f"{label}: {len(trial.state.new_ids)} new instances from {reader.stats.frames} frames "
+            print(f"{label}: {len(trial.state.new_ids)} new instances from {trial.frames} frames "
                   f"({reader.stats.skipped_total} skipped)")
     except (BagError, CheckpointError, BankError, ScoreProviderError, ValueError, FileNotFoundError) as error:
         print(f"evaluate: {error}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""`listen`: subscribe to /byenc/associations as any ROS 2 subscriber does; print each update, then the final
+"""`listen`: subscribe to byenc/associations as any ROS 2 subscriber does; print each update, then the final
 assignment as a table, and exit (exit status 1 when no final message came within --timeout)."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from rclpy.utilities import remove_ros_args
 from std_msgs.msg import String
 
 from byenc_ros.nodes.common import latched_qos
-from byenc_ros.schemas import PayloadError, validate
+from byenc_ros.wire import ASSOCIATIONS_TOPIC, PayloadError, parse_associations
 
 
 def update_line(payload: dict[str, Any]) -> str:
@@ -44,7 +44,9 @@ def assignment_table(payload: dict[str, Any]) -> str:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = argparse.ArgumentParser(prog="listen", description=__doc__)
-    parser.add_argument("--topic", default="/byenc/associations", help="associations topic")
+    parser.add_argument("--topic", default=ASSOCIATIONS_TOPIC,
+                        help=f"associations topic (default {ASSOCIATIONS_TOPIC}: relative, so /{ASSOCIATIONS_TOPIC} "
+                             "in the root namespace and moved by `--ros-args -r __ns:=/robot1`)")
     parser.add_argument("--timeout", type=float, default=600.0, help="give up after S seconds (default 600)")
     parser.add_argument("--output", type=Path, help="write the final payload (JSON)")
     parser.add_argument("--record", type=Path,
@@ -58,9 +60,8 @@ def main(argv: list[str] | None = None) -> int:
     def on_message(message: String) -> None:
         received_ns = time.time_ns()
         try:
-            payload = json.loads(message.data)
-            validate(payload, "associations")
-        except (json.JSONDecodeError, PayloadError) as error:
+            payload = parse_associations(message.data)
+        except PayloadError as error:
             node.get_logger().warning(f"not an associations payload: {error}")
             return
         if args.record:
@@ -71,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         if payload["final"]:
             final.append(payload)
 
-    node.create_subscription(String, args.topic, on_message, latched_qos())
+    subscription = node.create_subscription(String, args.topic, on_message, latched_qos())
+    topic = subscription.topic_name
     deadline = time.monotonic() + args.timeout
     try:
         while not final and time.monotonic() < deadline:
@@ -82,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         node.destroy_node()
         rclpy.try_shutdown()
     if not final:
-        print(f"listen: no final message on {args.topic} within {args.timeout:.0f} s", file=sys.stderr)
+        print(f"listen: no final message on {topic} within {args.timeout:.0f} s", file=sys.stderr)
         return 1
     print(assignment_table(final[0]))
     if args.output:

@@ -1,11 +1,14 @@
 """`play --bag BAG`: publish a bag's messages with their recorded stamps, paced by log time (no `ros2 bag play`
-needed). The recorded serialised messages go out unchanged; stamps stay as recorded (no /clock)."""
+needed). The recorded serialised messages go out unchanged; stamps stay as recorded (no /clock). Topics are
+published relative to play's namespace: as recorded in the root namespace, under /robot1 with
+`--ros-args -r __ns:=/robot1`."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import rclpy
@@ -20,16 +23,20 @@ from byenc_ros.ros_messages import message_class
 DISCOVERY_GRACE_S = 0.5
 
 
-def wait_for_subscribers(node: Node, publishers: dict, timeout_s: float) -> list[str]:
-    """Wait until every topic has a subscriber or the timeout passes; the topics still without one.
+def wait_for_subscribers(node: Node, publishers: dict, timeout_s: float,
+                         downstream: Sequence[str] = ()) -> list[str]:
+    """Wait until every published topic and every `downstream` topic has a subscriber, or the timeout passes;
+    the topics still without one.
 
     A publisher sees its subscriber a moment before that subscriber has matched the publisher, so a
     short grace period follows (without it the first frames can be lost on best-effort readers).
     """
     deadline = time.monotonic() + timeout_s
-    missing = list(publishers)
+    downstream = [node.resolve_topic_name(topic) for topic in downstream]
+    missing = [*publishers, *downstream]
     while node.context.ok():  # until Ctrl-C
         missing = [topic for topic, publisher in publishers.items() if publisher.get_subscription_count() == 0]
+        missing += [topic for topic in downstream if node.count_subscribers(topic) == 0]
         if not missing or time.monotonic() >= deadline:
             break
         time.sleep(0.05)
@@ -39,17 +46,17 @@ def wait_for_subscribers(node: Node, publishers: dict, timeout_s: float) -> list
 
 
 def play(node: Node, bag: Path, topics: list[str] | None, rate: float, start_s: float, wait_s: float,
-         qos_depth: int) -> int:
+         qos_depth: int, downstream: Sequence[str] = ()) -> int:
     """Publish the bag (until Ctrl-C); returns the number of messages published."""
     available = bag_topics(bag)
     wanted = topics or sorted(available)
     unknown = [topic for topic in wanted if topic not in available]
     if unknown:
         raise BagError(f"{bag}: no topic {', '.join(unknown)}; it has {', '.join(sorted(available))}")
-    publishers = {topic: node.create_publisher(message_class(available[topic]), topic, reliable_qos(qos_depth))
-                  for topic in wanted}
+    publishers = {topic: node.create_publisher(message_class(available[topic]), topic.lstrip("/"),
+                                               reliable_qos(qos_depth)) for topic in wanted}
     if wait_s > 0:
-        missing = wait_for_subscribers(node, publishers, wait_s)
+        missing = wait_for_subscribers(node, publishers, wait_s, downstream)
         if missing and node.context.ok():
             node.get_logger().warning(f"no subscriber after {wait_s:.1f} s on {', '.join(missing)}; playing anyway")
     first_ns: int | None = None
@@ -80,6 +87,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--topics", nargs="+", help="topics to publish (default: all in the bag)")
     parser.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
                         help="wait up to S seconds until every topic has a subscriber (default: do not wait)")
+    parser.add_argument("--downstream", nargs="+", default=[], metavar="TOPIC",
+                        help="with --wait-subscribers, also wait until these topics have a subscriber (e.g. "
+                             "byenc/observations byenc/votes: the encoder and association nodes are up)")
     parser.add_argument("--linger", type=float, default=1.0, metavar="S",
                         help="keep running S seconds after the last message so reliable readers get it all")
     parser.add_argument("--qos-depth", type=int, default=10, help="publisher history depth (reliable QoS)")
@@ -91,7 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     node = Node("play")
     try:
         started = time.monotonic()
-        count = play(node, args.bag, args.topics, args.rate, args.start, args.wait_subscribers, args.qos_depth)
+        count = play(node, args.bag, args.topics, args.rate, args.start, args.wait_subscribers, args.qos_depth,
+                     args.downstream)
         if not node.context.ok():
             print(f"play: interrupted after {count} messages", file=sys.stderr)
             return 130

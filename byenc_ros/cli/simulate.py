@@ -7,7 +7,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-from byenc_ros.simulator import DEFAULT_DEPTH_NOISE_M, TRIALS, Realism, SimulationReport, simulate
+from byenc_ros.sim.simulator import DEFAULT_DEPTH_NOISE_M, TRIALS, Realism, SimulationReport, simulate
 
 REALISM_FLAGS = {
     "palette": "distinct saturated colours instead of the household palette",

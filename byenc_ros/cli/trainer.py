@@ -11,7 +11,7 @@ from byenc_ros.bag_io import BagError, TrialReader
 from byenc_ros.checkpoint import CheckpointError
 from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, topics_from_args
 from byenc_ros.resources import resource_path
-from byenc_ros.scene_model import train_scene_model
+from byenc_ros.scene_training import train_scene_model
 from byenc_ros.training import TrainConfig
 
 

@@ -1,6 +1,6 @@
-"""`association`: /byenc/votes -> running vote tallies -> Hungarian assignment -> /byenc/associations (latched
-JSON, msg_schemas/associations.schema.json) and /byenc/association_markers; final on /byenc/finalize or when
-no votes came for idle_timeout_s."""
+"""`association`: byenc/votes -> running vote tallies -> assignment of the chosen method -> byenc/associations
+(latched JSON, msg_schemas/associations.schema.json) and byenc/association_markers; final on byenc/finalize or
+when no votes came for idle_timeout_s."""
 
 from __future__ import annotations
 
@@ -22,12 +22,19 @@ from visualization_msgs.msg import MarkerArray
 from byenc_ros.association import AssociationState, ScoreMatrix
 from byenc_ros.bag_io import WORLD_FRAME
 from byenc_ros.bank import BankError
-from byenc_ros.checkpoint import CheckpointError
-from byenc_ros.conversions import ConversionError, unpack_cloud
-from byenc_ros.evaluation import DEFAULT_METHOD, usable_clouds
-from byenc_ros.live import clouds_from_instances
+from byenc_ros.conversions import ConversionError
+from byenc_ros.methods import (
+    DEFAULT_METHOD,
+    METHODS,
+    method_assignment,
+    method_provider,
+    parse_method,
+    provider_scores,
+)
 from byenc_ros.nodes.common import (
+    QOS_DEPTH_RANGE,
     WARNING_PERIOD_PARAMETER,
+    ParameterSpec,
     ParameterTable,
     ProblemLog,
     StartupError,
@@ -37,27 +44,44 @@ from byenc_ros.nodes.common import (
     spin_nodes,
 )
 from byenc_ros.ros_messages import association_markers
-from byenc_ros.scene_model import SceneModel
-from byenc_ros.schemas import PayloadError, parse_votes
-from byenc_ros.scores import PROVIDERS, ScoreProviderError, make_score_provider
+from byenc_ros.scene_model import ReferenceScene
+from byenc_ros.scores import ScoreProviderError
+from byenc_ros.wire import (
+    ASSOCIATIONS_TOPIC,
+    FINALIZE_SERVICE,
+    INSTANCES_TOPIC,
+    MARKERS_TOPIC,
+    VOTES_TOPIC,
+    PayloadError,
+    associations_payload,
+    clouds_from_instances,
+    parse_votes,
+    unpack_cloud,
+)
 
 PARAMETERS: ParameterTable = {
-    "model_dir": ("", "trained scene model directory written by `trainer` (reference ids, centroids, clouds)"),
-    "method": (DEFAULT_METHOD, "bye (Hungarian on vote shares) or bye+<provider>: A = A_BYE + weight * A_other "
-                               f"with A_other from the fused instance clouds; providers: {', '.join(PROVIDERS)}"),
-    "weight": (1.0, "w in A = A_BYE + w * A_other"),
-    "clip_weights": ("", "open_clip weights on disk, for method bye+clip"),
-    "votes_topic": ("/byenc/votes", "input: per-frame votes (JSON)"),
-    "instance_map_topic": ("/byenc/instances", "input: fused instance clouds of the new trial (world frame)"),
-    "associations_topic": ("/byenc/associations", "output: associations payload (JSON), reliable + transient local"),
-    "markers_topic": ("/byenc/association_markers", "output: MarkerArray, a label per new object and a line "
-                                                     "to its reference object's old position"),
-    "finalize_service": ("/byenc/finalize", "std_srvs/Trigger service that publishes the final assignment"),
-    "publish_rate_hz": (20.0, "most running (final: false) updates per second; sent when votes or the instance "
-                              "map changed"),
-    "idle_timeout_s": (5.0, "publish the final assignment after this long without votes [s]"),
-    "world_frame": (WORLD_FRAME, "frame id of the markers"),
-    "qos_depth": (50, "history depth of the reliable votes subscription"),
+    "model_dir": ParameterSpec("", "trained scene model directory written by `trainer` (reference ids, centroids, "
+                                   "clouds)"),
+    "method": ParameterSpec(DEFAULT_METHOD, "bye (Hungarian on vote shares), bye-majority (majority vote), "
+                                            "bye+<provider> (A = A_BYE + weight * A_other with A_other from the fused "
+                                            "instance clouds) or <provider> alone", choices=METHODS),
+    "weight": ParameterSpec(1.0, "w in A = A_BYE + w * A_other", (0.0, 1000.0)),
+    "clip_weights": ParameterSpec("", "open_clip weights on disk, for the clip methods"),
+    "votes_topic": ParameterSpec(VOTES_TOPIC, "input: per-frame votes (JSON)"),
+    "instance_map_topic": ParameterSpec(INSTANCES_TOPIC, "input: fused instance clouds of the new trial (world "
+                                                         "frame)"),
+    "associations_topic": ParameterSpec(ASSOCIATIONS_TOPIC, "output: associations payload (JSON), reliable + "
+                                                            "transient local"),
+    "markers_topic": ParameterSpec(MARKERS_TOPIC, "output: MarkerArray, a label per new object and a line to its "
+                                                  "reference object's old position"),
+    "finalize_service": ParameterSpec(FINALIZE_SERVICE, "std_srvs/Trigger service that publishes the final "
+                                                        "assignment"),
+    "publish_rate_hz": ParameterSpec(20.0, "most running (final: false) updates per second; sent when votes or the "
+                                           "instance map changed", (0.1, 1000.0)),
+    "idle_timeout_s": ParameterSpec(5.0, "publish the final assignment after this long without votes [s]",
+                                    (0.1, 86400.0)),
+    "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the markers"),
+    "qos_depth": ParameterSpec(50, "history depth of the reliable votes subscription", QOS_DEPTH_RANGE),
     **WARNING_PERIOD_PARAMETER,
 }
 
@@ -70,23 +94,18 @@ class AssociationNode(Node):
         self.params = p = declare_parameters(self, PARAMETERS)
         if not p.model_dir:
             raise StartupError("association: parameter model_dir is not set (a directory written by `trainer`)")
-        self.provider = None
-        if p.method != "bye":
-            name = p.method.removeprefix("bye+")
-            if not p.method.startswith("bye+") or name not in PROVIDERS:
-                raise StartupError(f"association: method {p.method!r} is not one of bye, "
-                                   f"{', '.join('bye+' + n for n in PROVIDERS)}")
-            try:
-                self.provider = make_score_provider(name, **({"weights": p.clip_weights} if p.clip_weights else {}))
-            except ScoreProviderError as error:
-                raise StartupError(f"association: {error}") from error
+        self.method = parse_method(p.method)
         try:
-            model = SceneModel.load(p.model_dir, "cpu")
-        except (CheckpointError, BankError, FileNotFoundError, ValueError) as error:
+            self.provider = method_provider(self.method, p.clip_weights or None)
+        except ScoreProviderError as error:
+            raise StartupError(f"association: {error}") from error
+        try:
+            reference = ReferenceScene.load(p.model_dir)
+        except (BankError, OSError, ValueError) as error:
             raise StartupError(f"association: cannot load model_dir {p.model_dir}: {error}") from error
-        self.reference_clouds = usable_clouds(model.reference_clouds)
-        self.reference_centroids = model.bank.centroids
-        self.state = AssociationState(model.bank.reference_ids)
+        self.reference_clouds = reference.clouds
+        self.reference_centroids = reference.bank.centroids
+        self.state = AssociationState(reference.bank.reference_ids)
         self._known_references = set(self.state.reference_ids)
         self.problems = ProblemLog(self, p.warning_period_s)
         self.frames = 0
@@ -107,7 +126,8 @@ class AssociationNode(Node):
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, p.finalize_service, self._on_finalize)
         self.create_timer(1.0 / p.publish_rate_hz, self._on_timer)
-        self.get_logger().info(f"{p.votes_topic} -> {p.associations_topic} ({p.method}); "
+        self.get_logger().info(f"{self.resolve_topic_name(p.votes_topic)} -> "
+                               f"{self.resolve_topic_name(p.associations_topic)} ({p.method}); "
                                f"{len(self._known_references)} reference objects")
 
     def _on_votes(self, message: String) -> None:
@@ -138,8 +158,7 @@ class AssociationNode(Node):
             self.problems.warn(f"instance map rejected: {error}")
             return
         centroids = {i: cloud[:, :3].mean(axis=0) for i, cloud in clouds.items()}
-        other = None if self.provider is None else self.provider.score_matrix(usable_clouds(clouds),
-                                                                             self.reference_clouds)
+        other = None if self.provider is None else provider_scores(self.provider, clouds, self.reference_clouds)
         with self._lock:
             self.new_centroids, self.other, self._changed = centroids, other, True
 
@@ -162,10 +181,9 @@ class AssociationNode(Node):
     def publish(self, final: bool) -> dict:
         """Publish the current assignment (and markers); returns the payload."""
         with self._lock:
-            assignment = self.state.assign(self.other, weight=self.params.weight)
-            payload = self.state.to_payload(*self._stamp, final=final, method=self.params.method,
-                                            assignment=assignment)
-            payload["frames"] = self.frames
+            assignment = method_assignment(self.method, self.state, self.other, self.params.weight)
+            payload = associations_payload(self.state, *self._stamp, final=final, method=self.method.name,
+                                           assignment=assignment, frames=self.frames)
             markers = association_markers(payload, self.new_centroids, self.reference_centroids,
                                           self.params.world_frame)
             self._changed = False

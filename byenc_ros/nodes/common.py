@@ -5,24 +5,65 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Any
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.parameter import Parameter as RclpyParameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
 from byenc_ros.live import WarningThrottle
 from byenc_ros.resources import resource_path
 
-# name -> (default, description); the default fixes the parameter's type.
-ParameterTable = Mapping[str, tuple[Any, str]]
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """A node parameter: default (which fixes its type), description, and an inclusive numeric range or a
+    set of allowed strings, carried in its descriptor (`ros2 param describe`) and checked at start."""
+
+    default: Any
+    description: str
+    range: tuple[float, float] | None = None
+    choices: tuple[str, ...] | None = None
+
+    def checked(self, value: Any) -> Any:
+        """The value as the parameter's type; ValueError saying what is allowed."""
+        kind = type(self.default)
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)  # `-p rate:=5` reads as an integer
+        if type(value) is not kind:
+            raise ValueError(f"is a {type(value).__name__}, expected a {kind.__name__}")
+        if self.range is not None and not self.range[0] <= value <= self.range[1]:
+            raise ValueError(f"is outside its range [{self.range[0]}, {self.range[1]}]")
+        if self.choices is not None and value not in self.choices:
+            raise ValueError(f"is not one of {', '.join(self.choices)}")
+        return value
+
+    def descriptor(self) -> ParameterDescriptor:
+        """Read-only descriptor with the type, range and allowed values."""
+        descriptor = ParameterDescriptor(description=self.description, read_only=True,
+                                         type=RclpyParameter.Type.from_parameter_value(self.default).value)
+        if self.range is not None and isinstance(self.default, int):
+            descriptor.integer_range = [IntegerRange(from_value=int(self.range[0]), to_value=int(self.range[1]))]
+        elif self.range is not None:
+            descriptor.floating_point_range = [FloatingPointRange(from_value=float(self.range[0]),
+                                                                  to_value=float(self.range[1]))]
+        if self.choices is not None:
+            descriptor.additional_constraints = f"one of: {', '.join(self.choices)}"
+        return descriptor
+
+
+ParameterTable = Mapping[str, ParameterSpec]
+QOS_DEPTH_RANGE = (1, 1000)  # history depths
 
 # the parameter of every node's ProblemLog
 WARNING_PERIOD_PARAMETER: ParameterTable = {
-    "warning_period_s": (5.0, "bad-input warnings of one kind are shown at most once per this period [s]"),
+    "warning_period_s": ParameterSpec(5.0, "bad-input warnings of one kind are shown at most once per this "
+                                           "period [s]", (0.0, 86400.0)),
 }
 
 
@@ -45,11 +86,19 @@ class StartupError(RuntimeError):
 
 
 def declare_parameters(node: Node, table: ParameterTable) -> SimpleNamespace:
-    """Declare every parameter (read-only: nodes read them once at start) and return their values."""
+    """Declare every parameter (read-only: nodes read them once at start) and return their values; a value
+    of the wrong type or outside its range is a StartupError naming the parameter and what is allowed."""
     values = {}
-    for name, (default, description) in table.items():
-        descriptor = ParameterDescriptor(description=description, read_only=True)
-        values[name] = node.declare_parameter(name, default, descriptor).value
+    for name, spec in table.items():
+        given = node.declare_parameter(
+            name, spec.default, ParameterDescriptor(description=spec.description, dynamic_typing=True)).value
+        try:
+            value = spec.checked(given)
+        except ValueError as error:
+            raise StartupError(f"{node.get_name()}: parameter {name} {given!r} {error}") from None
+        node.set_parameters([RclpyParameter(name, value=value)])
+        node.set_descriptor(name, spec.descriptor())
+        values[name] = value
     return SimpleNamespace(**values)
 
 

@@ -1,5 +1,5 @@
-"""`encoder`: /byenc/observations -> embed each frame's observations as one batch -> k nearest memory-bank
-entries -> /byenc/votes (JSON per msg_schemas/votes.schema.json)."""
+"""`encoder`: byenc/observations -> embed each frame's observations as one batch -> k nearest memory-bank
+entries -> byenc/votes (JSON per msg_schemas/votes.schema.json)."""
 
 from __future__ import annotations
 
@@ -14,10 +14,11 @@ from std_msgs.msg import String
 
 from byenc_ros.bank import DEFAULT_K, BankError
 from byenc_ros.checkpoint import CheckpointError
-from byenc_ros.conversions import ConversionError, stamp_to_ns, unpack_cloud
-from byenc_ros.live import observations_from_cloud
+from byenc_ros.conversions import ConversionError, stamp_to_ns
 from byenc_ros.nodes.common import (
+    QOS_DEPTH_RANGE,
     WARNING_PERIOD_PARAMETER,
+    ParameterSpec,
     ParameterTable,
     ProblemLog,
     StartupError,
@@ -26,17 +27,18 @@ from byenc_ros.nodes.common import (
     spin_nodes,
 )
 from byenc_ros.scene_model import SceneModel
-from byenc_ros.schemas import votes_payload
+from byenc_ros.wire import OBSERVATIONS_TOPIC, VOTES_TOPIC, observations_from_cloud, unpack_cloud, votes_payload
 
 PARAMETERS: ParameterTable = {
-    "model_dir": ("", "trained scene model directory written by `trainer` (checkpoint + memory bank)"),
-    "k": (DEFAULT_K, "memory-bank neighbours per observation"),
-    "device": ("auto", "torch device: auto (CUDA when available), cpu or cuda"),
-    "torch_threads": (1, "torch CPU threads (0: torch's default, one per core); one frame's batch is small, "
-                         "and on a busy CPU more threads were 10x slower (190 vs 15 ms per frame, 2 cores)"),
-    "observations_topic": ("/byenc/observations", "input: per-frame partial observations"),
-    "votes_topic": ("/byenc/votes", "output: per-frame neighbour reference ids and distances (JSON)"),
-    "qos_depth": (50, "history depth of the reliable input and output"),
+    "model_dir": ParameterSpec("", "trained scene model directory written by `trainer` (checkpoint + memory bank)"),
+    "k": ParameterSpec(DEFAULT_K, "memory-bank neighbours per observation", (1, 1000)),
+    "device": ParameterSpec("auto", "torch device: auto (CUDA when available), cpu, cuda or cuda:N"),
+    "torch_threads": ParameterSpec(1, "torch CPU threads (0: torch's default, one per core); one frame's batch is "
+                                      "small, and on a busy CPU more threads were 10x slower (190 vs 15 ms per "
+                                      "frame, 2 cores)", (0, 256)),
+    "observations_topic": ParameterSpec(OBSERVATIONS_TOPIC, "input: per-frame partial observations"),
+    "votes_topic": ParameterSpec(VOTES_TOPIC, "output: per-frame neighbour reference ids and distances (JSON)"),
+    "qos_depth": ParameterSpec(50, "history depth of the reliable input and output", QOS_DEPTH_RANGE),
     **WARNING_PERIOD_PARAMETER,
 }
 

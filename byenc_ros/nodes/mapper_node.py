@@ -1,5 +1,5 @@
 """`mapper`: the five contract topics -> synchronised frames -> instance map; publishes each frame's partial
-observations on /byenc/observations and, at a low rate, the fused instance map on /byenc/instances."""
+observations on byenc/observations and, at a low rate, the fused instance map on byenc/instances."""
 
 from __future__ import annotations
 
@@ -13,10 +13,12 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 
 from byenc_ros.bag_io import CAMERA_FRAME, WORLD_FRAME, TrialTopics
 from byenc_ros.conversions import ConversionError, frame_from_messages, stamp_to_ns
-from byenc_ros.live import frame_problems, instances_cloud, observation_cloud
+from byenc_ros.live import frame_problems
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes.common import (
+    QOS_DEPTH_RANGE,
     WARNING_PERIOD_PARAMETER,
+    ParameterSpec,
     ParameterTable,
     ProblemLog,
     declare_parameters,
@@ -27,26 +29,33 @@ from byenc_ros.nodes.common import (
 )
 from byenc_ros.ros_messages import cloud_message
 from byenc_ros.sync import FRAME_KEYS, FrameSynchronizer
+from byenc_ros.wire import INSTANCES_TOPIC, OBSERVATIONS_TOPIC, instances_cloud, observation_cloud
 
 MESSAGE_TYPES = {"color": Image, "depth": Image, "instances": Image, "camera_info": CameraInfo,
                  "pose": PoseStamped}
 _TOPICS, _MAP = TrialTopics(), MapConfig()
 PARAMETERS: ParameterTable = {
-    **{f"{key}_topic": (topic, f"input {MESSAGE_TYPES[key].__name__} topic ({key})")
+    # relative names: /camera/... in the root namespace, /<ns>/camera/... under `-r __ns:=/<ns>`
+    **{f"{key}_topic": ParameterSpec(topic.lstrip("/"), f"input {MESSAGE_TYPES[key].__name__} topic ({key})")
        for key, topic in _TOPICS.by_key().items()},
-    "observations_topic": ("/byenc/observations", "output: per-frame partial observations (camera frame)"),
-    "instance_map_topic": ("/byenc/instances", "output: fused instance clouds (world frame), latched"),
-    "input_qos_depth": (10, "history depth of the sensor-data QoS input subscriptions"),
-    "output_qos_depth": (50, "history depth of the reliable /byenc/observations publisher"),
-    "sync_slop_s": (0.02, "approximate-time sync: largest stamp difference within one frame [s]"),
-    "sync_queue_size": (30, "messages per input topic kept while waiting for the frame's other topics"),
-    "min_points": (_MAP.min_points, "valid depth points a mask needs to become an observation"),
-    "depth_min_m": (_MAP.depth_min_m, "nearest depth used [m]"),
-    "depth_max_m": (_MAP.depth_max_m, "farthest depth used [m]"),
-    "voxel_size_m": (_MAP.voxel_size_m, "voxel size of the fused instance clouds [m]"),
-    "instance_map_period_s": (1.0, "seconds between /byenc/instances updates (only when the map changed)"),
-    "world_frame": (WORLD_FRAME, "frame id of /byenc/instances (the frame of the camera poses)"),
-    "camera_frame": (CAMERA_FRAME, "frame id of /byenc/observations when the colour image has none"),
+    "observations_topic": ParameterSpec(OBSERVATIONS_TOPIC, "output: per-frame partial observations (camera frame)"),
+    "instance_map_topic": ParameterSpec(INSTANCES_TOPIC, "output: fused instance clouds (world frame), latched"),
+    "input_qos_depth": ParameterSpec(10, "history depth of the sensor-data QoS input subscriptions",
+                                     QOS_DEPTH_RANGE),
+    "output_qos_depth": ParameterSpec(50, "history depth of the reliable observations publisher", QOS_DEPTH_RANGE),
+    "sync_slop_s": ParameterSpec(0.02, "approximate-time sync: largest stamp difference within one frame [s]",
+                                 (0.0, 1.0)),
+    "sync_queue_size": ParameterSpec(30, "messages per input topic kept while waiting for the frame's other "
+                                         "topics", (1, 10000)),
+    "min_points": ParameterSpec(_MAP.min_points, "valid depth points a mask needs to become an observation",
+                                (1, 1_000_000)),
+    "depth_min_m": ParameterSpec(_MAP.depth_min_m, "nearest depth used [m]", (0.0, 100.0)),
+    "depth_max_m": ParameterSpec(_MAP.depth_max_m, "farthest depth used [m]", (0.0, 100.0)),
+    "voxel_size_m": ParameterSpec(_MAP.voxel_size_m, "voxel size of the fused instance clouds [m]", (0.001, 1.0)),
+    "instance_map_period_s": ParameterSpec(1.0, "seconds between instance map updates (only when the map "
+                                                "changed)", (0.01, 3600.0)),
+    "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the instance map (the frame of the camera poses)"),
+    "camera_frame": ParameterSpec(CAMERA_FRAME, "frame id of the observations when the colour image has none"),
     **WARNING_PERIOD_PARAMETER,
 }
 

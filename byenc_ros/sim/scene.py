@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import pybullet_data
 
+from byenc_ros.conversions import quaternion_to_rotation
+
 DATA_DIR = Path(pybullet_data.getDataPath())
 RANDOM_URDF_COUNT = 500  # random_urdfs 000..499 only
 THIN_M = 0.03  # smallest bounding-box side below which an object is tagged "thin"
@@ -107,15 +109,6 @@ def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
                      cr * cp * sy - sr * sp * cy, cr * cp * cy + sr * sp * sy])
 
 
-def rotation_from_quaternion(q: np.ndarray) -> np.ndarray:
-    x, y, z, w = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def yaw_rotation(yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -136,7 +129,7 @@ def place_mesh(asset: Asset, longest_side: float) -> MeshPlacement:
     """Scale the asset's mesh to `longest_side`, stand it upright, centre it on its footprint."""
     raw = mesh_vertices(asset.mesh) * np.asarray(asset.aspect)
     q = quaternion_from_rpy(*asset.upright_rpy)
-    upright = raw @ rotation_from_quaternion(q).T
+    upright = raw @ quaternion_to_rotation(*q).T
     scale = longest_side / float(np.max(upright.max(axis=0) - upright.min(axis=0)))
     upright *= scale
     lo, hi = upright.min(axis=0), upright.max(axis=0)

@@ -27,10 +27,10 @@ from PIL import Image
 from scipy import ndimage
 
 from byenc_ros.bag_io import write_trial
+from byenc_ros.evaluation import GT_FORMAT
 from byenc_ros.frames import Frame
-from byenc_ros.sim_scene import DATA_DIR, Scene, SceneObject, generate_scene, quaternion_from_rpy, world_centre
+from byenc_ros.sim.scene import DATA_DIR, Scene, SceneObject, generate_scene, quaternion_from_rpy, world_centre
 
-GT_FORMAT = "byenc-gt/1"
 TRIALS = ("reference", "new")
 DEFAULT_DEPTH_NOISE_M = 0.0015  # depth noise sigma at 1 m; sigma(z) = DEPTH_NOISE * z^2 (Kinect-like)
 VERTICAL_FOV_DEG = 50.0

@@ -1,0 +1,311 @@
+"""Everything the nodes send each other, in one module that every sender and receiver reads.
+
+- topic names (relative: they resolve in the node's namespace, so `-r __ns:=/robot1` moves them all);
+- the PointCloud2 layout of /byenc/observations (camera frame, one cloud per frame) and
+  /byenc/instances (world frame): fields x, y, z, packed rgb, instance_id (uint32);
+- the JSON payloads of /byenc/votes and /byenc/associations (msg_schemas/*.schema.json).
+
+Pure (no rclpy); the nodes, `evaluate`, `listen` and the tests use the same functions.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+
+from byenc_ros.association import Assignment, AssociationState
+from byenc_ros.conversions import point_fields, read_point_fields
+from byenc_ros.frames import Observation
+from byenc_ros.resources import resource_path
+
+OBSERVATIONS_TOPIC = "byenc/observations"
+INSTANCES_TOPIC = "byenc/instances"
+VOTES_TOPIC = "byenc/votes"
+ASSOCIATIONS_TOPIC = "byenc/associations"
+MARKERS_TOPIC = "byenc/association_markers"
+FINALIZE_SERVICE = "byenc/finalize"
+
+CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "rgb", "instance_id"],
+                        "formats": ["<f4", "<f4", "<f4", "<f4", "<u4"],
+                        "offsets": [0, 4, 8, 12, 16], "itemsize": 20})
+CLOUD_FIELDS = point_fields(CLOUD_DTYPE)  # (name, offset, datatype, count)
+CLOUD_POINT_STEP = CLOUD_DTYPE.itemsize
+
+SCHEMA_NAMES = ("associations", "votes")
+VOTES_SCHEMA = "byenc_ros/votes/1"
+ASSOCIATIONS_SCHEMA = "byenc_ros/associations/1"
+
+
+def pack_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> np.ndarray:
+    """(N,3) xyz, (N,3) uint8 or [0,1] float rgb, (N,) ids -> flat uint8 PointCloud2 data (CLOUD_FIELDS)."""
+    colour = np.asarray(rgb)
+    if colour.dtype != np.uint8:
+        colour = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8)
+    colour = colour.astype(np.uint32)
+    points = np.empty(len(xyz), dtype=CLOUD_DTYPE)
+    points["x"], points["y"], points["z"] = (np.asarray(xyz, dtype=np.float32)[:, i] for i in range(3))
+    points["rgb"] = ((colour[:, 0] << 16) | (colour[:, 1] << 8) | colour[:, 2]).view(np.float32)
+    points["instance_id"] = np.asarray(instance_ids, dtype=np.uint32)
+    return points.view(np.uint8).reshape(-1)
+
+
+def unpack_cloud(msg: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PointCloud2 with x, y, z, rgb, instance_id -> (N,3) float32 xyz, (N,3) uint8 rgb, (N,) int64 ids."""
+    columns = read_point_fields(msg, {"x": None, "y": None, "z": None, "rgb": np.dtype(np.uint32),
+                                      "instance_id": None})
+    xyz = np.stack([columns[axis].astype(np.float32) for axis in "xyz"], axis=1)
+    packed = columns["rgb"]
+    rgb = np.stack([(packed >> 16) & 255, (packed >> 8) & 255, packed & 255], axis=1).astype(np.uint8)
+    return xyz, rgb, columns["instance_id"].astype(np.int64)
+
+
+def observation_cloud(observations: Sequence[Observation], T_world_cam: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A frame's observations as one camera-frame cloud: (N, 3) float32 xyz, (N, 3) rgb in [0, 1], (N,) ids.
+
+    Each observation's centred points are moved back to their camera-frame mean (the world centroid
+    seen from the camera).
+    """
+    if not observations:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, np.uint32)
+    R, t = T_world_cam[:3, :3], T_world_cam[:3, 3]
+    xyz = [o.points[:, :3].astype(np.float64) + (o.world_centroid - t) @ R for o in observations]
+    ids = [np.full(o.num_points, o.instance_id, np.uint32) for o in observations]
+    return (np.vstack(xyz).astype(np.float32), np.vstack([o.points[:, 3:6] for o in observations]),
+            np.concatenate(ids))
+
+
+def observations_from_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray
+                            ) -> tuple[list[int], list[np.ndarray]]:
+    """Inverse of observation_cloud: sorted ids and per id the (N, 6) float32 centred XYZ + RGB in [0, 1]."""
+    new_ids, points = [], []
+    for instance_id, part in _groups(instance_ids):
+        centred = xyz[part].astype(np.float64)
+        centred -= centred.mean(axis=0)
+        colour = rgb[part].astype(np.float32) / np.float32(255.0)
+        new_ids.append(int(instance_id))
+        points.append(np.hstack([centred.astype(np.float32), colour]))
+    return new_ids, points
+
+
+def instances_cloud(clouds: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Instance clouds {id: (N, 6) world XYZ + RGB} -> one cloud (xyz, rgb, ids)."""
+    ids = sorted(clouds)
+    if not ids:
+        return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.float32), np.zeros(0, np.uint32)
+    points = np.vstack([clouds[i] for i in ids])
+    labels = np.concatenate([np.full(len(clouds[i]), i, np.uint32) for i in ids])
+    return points[:, :3], points[:, 3:6], labels
+
+
+def clouds_from_instances(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> dict[int, np.ndarray]:
+    """Inverse of instances_cloud: {id: (N, 6) float32 world XYZ + RGB in [0, 1]}."""
+    colour = rgb.astype(np.float32) / np.float32(255.0)
+    return {i: np.hstack([xyz[part], colour[part]]).astype(np.float32) for i, part in _groups(instance_ids)}
+
+
+def _groups(instance_ids: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(id, point indices) per non-zero id, by increasing id."""
+    if len(instance_ids) == 0:
+        return []
+    order = np.argsort(instance_ids, kind="stable")
+    ids, starts = np.unique(instance_ids[order], return_index=True)
+    return [(int(i), part) for i, part in zip(ids.tolist(), np.split(order, starts[1:]), strict=True) if i != 0]
+
+
+class PayloadError(ValueError):
+    """A payload that is not valid JSON or does not follow its schema."""
+
+
+def schema_path(name: str) -> Path:
+    """Path of the JSON Schema file `name` ("associations" or "votes")."""
+    if name not in SCHEMA_NAMES:
+        raise ValueError(f"unknown schema {name!r}; known: {list(SCHEMA_NAMES)}")
+    return resource_path("msg_schemas", f"{name}.schema.json")
+
+
+@cache
+def load_schema(name: str) -> dict[str, Any]:
+    """The parsed JSON Schema `name`."""
+    return json.loads(schema_path(name).read_text(encoding="utf-8"))
+
+
+@cache
+def _validator(name: str) -> jsonschema.Draft202012Validator:
+    return jsonschema.Draft202012Validator(load_schema(name))
+
+
+def validate(payload: Any, name: str) -> None:
+    """Raise PayloadError naming the offending field if payload does not follow schema `name`."""
+    error = jsonschema.exceptions.best_match(_validator(name).iter_errors(payload))
+    if error is not None:
+        where = "/".join(str(part) for part in error.absolute_path) or "(root)"
+        raise PayloadError(f"invalid {name} payload at {where}: {error.message}")
+
+
+@dataclass(frozen=True)
+class ObservationVotes:
+    """Retrieval result of one partial observation: its new id, neighbour reference ids and distances."""
+
+    new_id: int
+    reference_ids: tuple[int, ...]
+    distances: tuple[float, ...]
+    num_points: int
+
+
+@dataclass(frozen=True)
+class Votes:
+    """A parsed /byenc/votes message."""
+
+    stamp_sec: int
+    stamp_nanosec: int
+    k: int
+    observations: tuple[ObservationVotes, ...]
+
+
+def votes_payload(
+    stamp_sec: int,
+    stamp_nanosec: int,
+    k: int,
+    new_ids: Sequence[int] | np.ndarray,
+    neighbour_ids: np.ndarray,
+    distances: np.ndarray,
+    num_points: Sequence[int] | np.ndarray,
+) -> dict[str, Any]:
+    """The votes payload of one frame: k asked for; per observation b, new_ids[b], the (B, k') neighbour
+    reference ids and distances returned by MemoryBank.query (k' <= k), and num_points[b].
+
+    Checked with numpy rather than the schema (cheap enough for every frame); parse_votes accepts it."""
+    new_ids, num_points = np.asarray(new_ids), np.asarray(num_points)
+    neighbour_ids, distances = np.asarray(neighbour_ids), np.asarray(distances)
+    if neighbour_ids.ndim != 2 or neighbour_ids.shape != distances.shape:
+        raise ValueError(f"neighbour ids {neighbour_ids.shape} and distances {distances.shape} must be equal (B, k)")
+    if new_ids.shape != (neighbour_ids.shape[0],) or num_points.shape != new_ids.shape:
+        raise ValueError("new_ids, num_points and neighbour rows must have the same length")
+    if k < 1 or neighbour_ids.shape[1] > k or (new_ids.size and neighbour_ids.shape[1] == 0):
+        raise ValueError(f"need 1..k={k} neighbours per observation, got {neighbour_ids.shape[1]}")
+    if (new_ids < 1).any() or (neighbour_ids < 1).any() or (num_points < 1).any():
+        raise ValueError("instance ids and point counts must be >= 1")
+    if not (np.isfinite(distances) & (distances >= 0)).all():
+        raise ValueError("distances must be finite and >= 0")
+    if stamp_sec < 0 or not 0 <= stamp_nanosec < 1_000_000_000:
+        raise ValueError(f"invalid stamp {stamp_sec}.{stamp_nanosec:09d}")
+    return {
+        "schema": VOTES_SCHEMA,
+        "stamp": {"sec": int(stamp_sec), "nanosec": int(stamp_nanosec)},
+        "k": int(k),
+        "observations": [
+            {"new_id": new_id, "reference_ids": ids, "distances": dists, "num_points": points}
+            for new_id, ids, dists, points in zip(
+                new_ids.tolist(),
+                neighbour_ids.tolist(),
+                distances.astype(float).tolist(),
+                num_points.tolist(),
+                strict=True,
+            )
+        ],
+    }
+
+
+def _check_votes(payload: Any) -> None:
+    validate(payload, "votes")
+    for index, observation in enumerate(payload["observations"]):
+        if len(observation["reference_ids"]) != len(observation["distances"]):
+            raise PayloadError(f"invalid votes payload at observations/{index}: reference_ids and distances differ")
+        if len(observation["reference_ids"]) > payload["k"]:
+            raise PayloadError(f"invalid votes payload at observations/{index}: more than k={payload['k']} neighbours")
+
+
+def _reject_constant(name: str) -> None:
+    raise PayloadError(f"invalid payload: {name} is not allowed (JSON has no NaN or Infinity)")
+
+
+def parse_votes(text: str | bytes) -> Votes:
+    """Parse and validate a /byenc/votes JSON string; PayloadError (a ValueError) says what is wrong."""
+    try:
+        payload = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise PayloadError(f"votes payload is not valid JSON: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise PayloadError(f"votes payload is not UTF-8 text: {exc}") from exc
+    _check_votes(payload)
+    return Votes(
+        stamp_sec=int(payload["stamp"]["sec"]),
+        stamp_nanosec=int(payload["stamp"]["nanosec"]),
+        k=int(payload["k"]),
+        observations=tuple(
+            ObservationVotes(
+                new_id=int(o["new_id"]),
+                reference_ids=tuple(int(i) for i in o["reference_ids"]),
+                distances=tuple(float(d) for d in o["distances"]),
+                num_points=int(o["num_points"]),
+            )
+            for o in payload["observations"]
+        ),
+    )
+
+
+def associations_payload(
+    state: AssociationState,
+    stamp_sec: int,
+    stamp_nanosec: int,
+    *,
+    final: bool,
+    method: str,
+    assignment: Assignment | None = None,
+    frames: int | None = None,
+) -> dict[str, Any]:
+    """The associations payload (msg_schemas/associations.schema.json) of an assignment of `state`
+    (default: state.assign()). Extra fields: per object "probabilities" (non-zero vote shares); "frames"
+    (frames voted on) when given."""
+    if not (isinstance(stamp_sec, int | np.integer) and isinstance(stamp_nanosec, int | np.integer)):
+        raise ValueError(f"stamp must be integers, got {stamp_sec!r}, {stamp_nanosec!r}")
+    if stamp_sec < 0 or not 0 <= stamp_nanosec < 1_000_000_000:
+        raise ValueError(f"invalid stamp {stamp_sec}.{stamp_nanosec:09d}")
+    if assignment is None:
+        assignment = state.assign()
+    if assignment.reference_ids != state.reference_ids:
+        raise ValueError("assignment was computed for other reference ids")
+    objects = []
+    for new_id in assignment.new_ids:
+        votes = state.tally(new_id)
+        total = sum(votes.values())
+        objects.append({
+            "new_id": int(new_id),
+            "reference_id": assignment.reference_of(new_id),
+            "score": assignment.score_of(new_id),
+            "majority_id": state.majority(new_id),
+            "votes": {str(ref): count for ref, count in votes.items()},
+            "observations": state.observations(new_id),
+            "probabilities": {str(ref): count / total for ref, count in votes.items()},
+        })
+    payload = {
+        "schema": ASSOCIATIONS_SCHEMA,
+        "stamp": {"sec": int(stamp_sec), "nanosec": int(stamp_nanosec)},
+        "final": bool(final),
+        "method": str(method),
+        "objects": objects,
+        "unmatched_reference_ids": [int(i) for i in assignment.unmatched_reference_ids],
+    }
+    if frames is not None:
+        payload["frames"] = int(frames)
+    return payload
+
+
+def parse_associations(text: str | bytes) -> dict[str, Any]:
+    """Parse and validate a /byenc/associations JSON string; PayloadError says what is wrong."""
+    try:
+        payload = json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise PayloadError(f"associations payload is not valid JSON: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise PayloadError(f"associations payload is not UTF-8 text: {exc}") from exc
+    validate(payload, "associations")
+    return payload
