@@ -38,7 +38,8 @@ setup(
     license="Apache-2.0",
     # colcon test picks pytest when the "test" extra names it (colcon-core reads extras_require; setuptools
     # ignores tests_require, and colcon then falls back to unittest, which finds nothing)
-    extras_require={"test": ["pytest"]},
+    # "sim": the optional pybullet simulator (byenc_ros/sim, `simulate`); the tests simulate scenes too
+    extras_require={"sim": ["pybullet", "pillow"], "test": ["pytest", "pybullet", "pillow", "mcap-ros2-support"]},
     entry_points={
         "console_scripts": [f"{name} = {target}" for name, target in CONSOLE_SCRIPTS.items()],
     },

@@ -1,4 +1,4 @@
-"""Object association (paper Sec. III-E): running kNN vote tallies, vote-share probabilities,
+"""Object association (paper Sec. IV-E): running kNN vote tallies, vote-share probabilities,
 majority ids, and a Hungarian assignment on A = A_BYE + w * A_other.
 
 Rows (new ids) and columns (reference ids) are always sorted by id, so the same votes and scores

@@ -175,11 +175,6 @@ class TrialReader:
         LOGGER.warning("%s: skipped %s", self.path.name, detail)
 
 
-def read_trial(path: Path, topics: TrialTopics = TrialTopics(), slop_s: float = 0.02) -> Iterator[Frame]:
-    """Usable Frames of a trial bag (see TrialReader for statistics)."""
-    return iter(TrialReader(path, topics, slop_s))
-
-
 def bag_message(spec: MessageFields) -> Any:
     """MessageFields -> the rosbags Jazzy typestore message (nested messages built first)."""
     return TYPESTORE.types[spec.type_name](**{

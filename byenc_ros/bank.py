@@ -1,4 +1,4 @@
-"""Object memory bank (paper Sec. III-D): reference embeddings, their instance ids, instance centroids.
+"""Object memory bank (paper Sec. IV-D): reference embeddings, their instance ids, instance centroids.
 
 Exact Euclidean k-nearest-neighbour retrieval: one matrix multiply per chunk of queries
 (|q|^2 - 2 q.b + |b|^2), torch.topk for the k smallest, then the k distances are recomputed

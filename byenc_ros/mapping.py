@@ -171,9 +171,6 @@ class InstanceMap:
         """Instance id -> (3,) world centroid of its fused cloud."""
         return {i: cloud[:, :3].mean(axis=0).astype(np.float64) for i, cloud in self.instance_clouds().items()}
 
-    def observations_of(self, instance_id: int) -> list[Observation]:
-        return [o for o in self.observations if o.instance_id == instance_id]
-
     def save(self, out_dir: Path) -> None:
         """instances.npz, instances/instance_<id>.ply and observations.npz under out_dir."""
         out_dir = Path(out_dir)

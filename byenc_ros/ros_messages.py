@@ -15,11 +15,11 @@ from typing import Any
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point
-from sensor_msgs.msg import Image, PointCloud2, PointField
+from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import ColorRGBA, Header
 from visualization_msgs.msg import Marker, MarkerArray
 
-from byenc_ros.conversions import MessageFields, frame_message_fields, header_fields, image_message_fields
+from byenc_ros.conversions import MessageFields, frame_message_fields, header_fields
 from byenc_ros.frames import Frame
 from byenc_ros.wire import CLOUD_FIELDS, CLOUD_POINT_STEP, pack_cloud
 
@@ -51,10 +51,6 @@ def ros_message(spec: MessageFields) -> Any:
             value = byte_array(value) if value.dtype == np.uint8 else value.tolist()
         values[name] = value
     return message_class(spec.type_name)(**values)
-
-
-def image_message(pixels: np.ndarray, encoding: str, stamp_ns: int, frame_id: str) -> Image:
-    return ros_message(image_message_fields(pixels, encoding, stamp_ns, frame_id))
 
 
 def frame_messages(frame: Frame, camera_frame: str, world_frame: str) -> dict[str, Any]:

@@ -19,7 +19,6 @@ from byenc_ros.bag_io import (
     TrialReader,
     TrialTopics,
     frame_messages,
-    read_trial,
     write_trial,
 )
 from byenc_ros.sync import FRAME_KEYS
@@ -124,7 +123,7 @@ def test_approximate_stamps_pair_within_the_slop_only(tmp_path: Path):
         return message
 
     write_messages(tmp_path / "shifted", frames, shift_depth)
-    assert len(list(read_trial(tmp_path / "shifted", slop_s=0.02))) == 3
+    assert len(list(TrialReader(tmp_path / "shifted", slop_s=0.02))) == 3
     strict = TrialReader(tmp_path / "shifted", slop_s=0.002)
     assert list(strict) == [] and strict.stats.skipped_total >= 3
 
@@ -135,13 +134,13 @@ def test_bag_without_trial_topics_lists_what_it_has(tmp_path: Path):
         message = TYPESTORE.types["std_msgs/msg/String"](data="hi")
         writer.write(connection, 1, bytes(TYPESTORE.serialize_cdr(message, "std_msgs/msg/String")))
     with pytest.raises(BagError, match=r"it has: /chatter \[std_msgs/msg/String\]"):
-        list(read_trial(tmp_path / "other"))
+        list(TrialReader(tmp_path / "other"))
     with pytest.raises(BagError, match="no such bag"):
-        list(read_trial(tmp_path / "missing"))
+        list(TrialReader(tmp_path / "missing"))
 
 
 def test_custom_topic_names(tmp_path: Path, plane_frames):
     topics = TrialTopics(color="/rgb", depth="/d", instances="/seg", camera_info="/info", pose="/odom_cam")
     write_trial(tmp_path / "renamed", plane_frames, topics)
-    assert len(list(read_trial(tmp_path / "renamed", topics))) == len(plane_frames)
+    assert len(list(TrialReader(tmp_path / "renamed", topics))) == len(plane_frames)
     assert set(FRAME_KEYS) == set(topics.by_key())

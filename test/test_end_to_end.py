@@ -1,8 +1,10 @@
 """Issue 4 §2, real processes over real DDS: simulate -> trainer -> the installed node executables (separate
-processes, or `pipeline`) -> `play` the new trial -> a separate `listen` subscriber process.
+processes, or `pipeline`, or separate processes with the shipped parameters in a namespace with a remapped input)
+-> `play` the new trial -> a separate `listen` subscriber process.
 
 Asserts: running updates arrive during the replay with growing tallies, a final message arrives, its assignment
-is the one `evaluate` writes for the same bag and model, and a subscriber that joins afterwards still gets it.
+is the one `evaluate` writes for the same bag and model (every frame counted: nothing dropped), a subscriber that
+joins afterwards still gets it, and every topic lives in the run's namespace.
 """
 
 from __future__ import annotations
@@ -25,8 +27,39 @@ pytestmark = pytest.mark.slow
 TINY_TRAINING = {"arch": "pointnet", "encoder": {"point_widths": [32, 64, 128], "global_widths": [64]},
                  "num_points": 64, "batch_size": 16, "max_iterations": 20, "val_every": 10, "progress": False,
                  "device": "cpu", "num_threads": 2}
-IDLE_TIMEOUT_S = 5.0  # a final message mid-replay would need a 5 s stall
+IDLE_TIMEOUT_S = 5.0  # the shipped default; a final message mid-replay would need a 5 s stall
 STARTUP_TIMEOUT_S = 90.0
+TUNED = ("device:=cpu", f"idle_timeout_s:={IDLE_TIMEOUT_S}", "input_qos_depth:=100", "torch_threads:=1")
+
+
+@dataclass(frozen=True)
+class Setup:
+    """How the live run starts: executables, parameter overrides beyond model_dir, the namespace of every process
+    (`-r __ns:=`), and the pose topic (relative; anything but camera/pose is a `-r` remap of play and mapper)."""
+
+    name: str
+    executables: tuple[str, ...]
+    overrides: tuple[str, ...]
+    offset: int
+    namespace: str = ""
+    pose_topic: str = "camera/pose"
+
+    def ros_args(self) -> list[str]:
+        remaps = ([f"__ns:={self.namespace}"] if self.namespace else []) + \
+            ([f"camera/pose:={self.pose_topic}"] if self.pose_topic != "camera/pose" else [])
+        return ["--ros-args", *(a for remap in remaps for a in ("-r", remap))]
+
+    def topic(self, relative: str) -> str:
+        return f"{self.namespace}/{relative}"
+
+
+SETUPS = (
+    Setup("separate", ("mapper", "encoder", "association"), TUNED, offset=29),
+    Setup("pipeline", ("pipeline",), TUNED, offset=41),
+    # the shipped parameters (input_qos_depth 10 ...), a whole robot's pipeline in /robot1, its pose topic remapped
+    Setup("namespaced-defaults", ("mapper", "encoder", "association"), (), offset=53, namespace="/robot1",
+          pose_topic="tracking/camera_pose"),
+)
 
 
 @pytest.fixture(scope="module")
@@ -61,6 +94,7 @@ class LiveRun:
     play_started_ns: int
     play_ended_ns: int
     late_final: dict
+    topics: set[str]  # of the ROS graph while the nodes ran
 
 
 def wait_for_graph(probe: Probe, expected: dict[str, str], processes: list[NodeProcess]) -> None:
@@ -75,34 +109,38 @@ def wait_for_graph(probe: Probe, expected: dict[str, str], processes: list[NodeP
                      lambda: f"the nodes to subscribe to {expected}\n" + "\n".join(p.log() for p in processes))
 
 
-def run_live(install: Path, model: Path, scene: Path, work: Path, executables: list[str], offset: int) -> LiveRun:
-    env = ros_environment(offset, source_tree=False)
-    parameters = ["--ros-args", "--params-file", str(install / "byenc_ros" / "share" / "byenc_ros" / "config" /
-                                                     "byenc.yaml"),
-                  "-p", f"model_dir:={model}", "-p", "device:=cpu", "-p", f"idle_timeout_s:={IDLE_TIMEOUT_S}",
-                  "-p", "input_qos_depth:=100", "-p", "torch_threads:=1"]
-    nodes = [NodeProcess(installed(install, name, *parameters), env, work / f"{name}.log") for name in executables]
+def run_live(install: Path, model: Path, scene: Path, work: Path, setup: Setup) -> LiveRun:
+    env = ros_environment(setup.offset, source_tree=False)
+    parameters = [*setup.ros_args(), "--params-file",
+                  str(install / "byenc_ros" / "share" / "byenc_ros" / "config" / "byenc.yaml"),
+                  *(a for value in (f"model_dir:={model}", *setup.overrides) for a in ("-p", value))]
+    nodes = [NodeProcess(installed(install, name, *parameters), env, work / f"{name}.log")
+             for name in setup.executables]
     record = work / "updates.jsonl"
     listener = NodeProcess(installed(install, "listen", "--record", str(record), "--output",
-                                     str(work / "final.json"), "--timeout", "180"), env, work / "listen.log")
+                                     str(work / "final.json"), "--timeout", "180", *setup.ros_args()),
+                           env, work / "listen.log")
     processes = [*nodes, listener]
     try:
         with environment(env):
             probe = Probe("graph_probe")
             try:
-                wait_for_graph(probe, {"/camera/pose": "mapper", "/byenc/observations": "encoder",
-                                       "/byenc/votes": "association", "/byenc/associations": "listen"}, processes)
+                wait_for_graph(probe, {setup.topic(setup.pose_topic): "mapper",
+                                       setup.topic("byenc/observations"): "encoder",
+                                       setup.topic("byenc/votes"): "association",
+                                       setup.topic("byenc/associations"): "listen"}, processes)
+                topics = {name for name, _ in probe.node.get_topic_names_and_types()}
             finally:
                 probe.close()
         play_started_ns = time.time_ns()
         play = NodeProcess(installed(install, "play", "--bag", str(scene / "new"), "--wait-subscribers", "30",
-                                     "--linger", "0.5"), env, work / "play.log")
+                                     "--linger", "0.5", *setup.ros_args()), env, work / "play.log")
         processes.append(play)
         assert play.wait(120) == 0, play.log()
         play_ended_ns = time.time_ns()
         assert listener.wait(60 + IDLE_TIMEOUT_S) == 0, listener.log() + "\n".join(n.log() for n in nodes)
-        late = NodeProcess(installed(install, "listen", "--output", str(work / "late.json"), "--timeout", "30"),
-                           env, work / "late.log")
+        late = NodeProcess(installed(install, "listen", "--output", str(work / "late.json"), "--timeout", "30",
+                                     *setup.ros_args()), env, work / "late.log")
         processes.append(late)
         assert late.wait(60) == 0, late.log()
         for node in nodes:
@@ -111,16 +149,15 @@ def run_live(install: Path, model: Path, scene: Path, work: Path, executables: l
         stop_all(processes)
     records = [json.loads(line) for line in record.read_text().splitlines()]
     logs = "\n".join(p.log() for p in (*nodes, play))
-    return LiveRun(records, logs, play_started_ns, play_ended_ns, json.loads((work / "late.json").read_text()))
+    return LiveRun(records, logs, play_started_ns, play_ended_ns, json.loads((work / "late.json").read_text()),
+                   topics)
 
 
-@pytest.fixture(scope="module", params=[("separate", ["mapper", "encoder", "association"]),
-                                        ("pipeline", ["pipeline"])], ids=lambda p: p[0])
+@pytest.fixture(scope="module", params=SETUPS, ids=lambda setup: setup.name)
 def live(request: pytest.FixtureRequest, colcon_install: Path, model: Path, scene: Path, offline: dict,
          tmp_path_factory: pytest.TempPathFactory) -> Iterator[LiveRun]:
-    name, executables = request.param
-    yield run_live(colcon_install, model, scene, tmp_path_factory.mktemp(name), executables,
-                   offset=29 if name == "separate" else 41)
+    setup: Setup = request.param
+    yield run_live(colcon_install, model, scene, tmp_path_factory.mktemp(setup.name), setup)
 
 
 def assignment(payload: dict) -> dict[int, int | None]:
@@ -154,3 +191,12 @@ def test_final_assignment_equals_the_offline_evaluation(live: LiveRun, offline: 
 
 def test_a_subscriber_joining_after_the_final_message_receives_it(live: LiveRun):
     assert live.late_final == live.records[-1]["payload"]
+
+
+def test_topics_live_in_the_namespace_of_the_run(live: LiveRun, request: pytest.FixtureRequest):
+    setup: Setup = request.node.callspec.params["live"]
+    byenc = {t for t in live.topics if "/byenc/" in t}
+    assert {setup.topic(f"byenc/{name}") for name in ("observations", "instances", "votes", "associations",
+                                                      "association_markers")} <= byenc
+    assert all(t.startswith(f"{setup.namespace}/byenc/") for t in byenc), byenc
+    assert setup.topic(setup.pose_topic) in live.topics and setup.topic("camera/color/image_raw") in live.topics

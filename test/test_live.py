@@ -12,6 +12,7 @@ from visualization_msgs.msg import Marker
 from byenc_ros.conversions import (
     depth_from_image,
     frame_from_messages,
+    image_message_fields,
     instances_from_image,
     rgb_from_image,
     stamp_to_ns,
@@ -20,7 +21,7 @@ from byenc_ros.live import WarningThrottle, frame_problems, problem_kind
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes import association_node, encoder_node, mapper_node
 from byenc_ros.resources import resource_path
-from byenc_ros.ros_messages import association_markers, cloud_message, frame_messages, image_message, message_class
+from byenc_ros.ros_messages import association_markers, cloud_message, frame_messages, message_class, ros_message
 from byenc_ros.sync import FRAME_KEYS
 from byenc_ros.wire import (
     clouds_from_instances,
@@ -98,7 +99,7 @@ def test_frame_messages_convert_back_to_the_frame():
     ("32SC1", np.array([[5, -1], [0, 70000]], np.int32)),
 ])
 def test_image_message_round_trips_each_kind(encoding: str, pixels: np.ndarray):
-    message = image_message(pixels, encoding, 7, "camera")
+    message = ros_message(image_message_fields(pixels, encoding, 7, "camera"))
     if encoding == "bgr8":
         np.testing.assert_array_equal(rgb_from_image(message), pixels[:, :, ::-1])
     elif encoding == "32FC1":

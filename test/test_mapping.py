@@ -47,7 +47,7 @@ def test_map_fuses_world_points_and_keeps_centred_observations(tmp_path: Path):
     instance_map = InstanceMap().integrate_all(frames)
     assert instance_map.instance_ids == [7, 300]
     assert instance_map.observation_counts == {7: 4, 300: 4}
-    observations = instance_map.observations_of(300)
+    observations = [o for o in instance_map.observations if o.instance_id == 300]
     assert len(observations) == 4
     for n, observation in enumerate(observations):
         np.testing.assert_allclose(observation.points[:, :3].mean(axis=0), 0.0, atol=1e-5)
@@ -80,12 +80,12 @@ def test_build_map_command_writes_map_table_and_png(tmp_path: Path, capsys):
 
 
 def test_simulated_trials_map_every_gt_object_within_5_cm(tmp_path: Path):
-    from byenc_ros.bag_io import read_trial
+    from byenc_ros.bag_io import TrialReader
     from byenc_ros.sim.simulator import simulate
 
     gt = simulate(tmp_path, seed=3, frames=40, width=320, height=240).ground_truth
     assert len(gt["objects"]) >= 10
-    maps = {trial: InstanceMap().integrate_all(read_trial(tmp_path / trial)) for trial in ("reference", "new")}
+    maps = {trial: InstanceMap().integrate_all(TrialReader(tmp_path / trial)) for trial in ("reference", "new")}
     assert not set(maps["reference"].instance_ids) & set(maps["new"].instance_ids)
     for item in gt["objects"]:
         for trial in ("reference", "new"):

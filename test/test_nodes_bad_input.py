@@ -30,11 +30,11 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from byenc_ros.bank import MemoryBank
-from byenc_ros.conversions import stamp_to_ns
+from byenc_ros.conversions import image_message_fields, stamp_to_ns
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes.common import latched_qos, reliable_qos
 from byenc_ros.nodes.mapper_node import MESSAGE_TYPES
-from byenc_ros.ros_messages import cloud_message, frame_messages, image_message
+from byenc_ros.ros_messages import cloud_message, frame_messages, ros_message
 from byenc_ros.scene_model import BANK_NAME
 from byenc_ros.sync import FRAME_KEYS
 from byenc_ros.wire import instances_cloud, observation_cloud, votes_payload
@@ -137,12 +137,14 @@ def mapper(probe: Probe, ros_env: dict[str, str], tmp_path_factory: pytest.TempP
 def _nan_inf_depth(m: dict[str, Any]) -> None:
     depth = np.full((m["depth"].height, m["depth"].width), np.nan, np.float32)
     depth[::2] = np.inf
-    m["depth"] = image_message(depth, "32FC1", stamp_to_ns(m["depth"].header.stamp), m["depth"].header.frame_id)
+    m["depth"] = ros_message(image_message_fields(depth, "32FC1", stamp_to_ns(m["depth"].header.stamp),
+                                                  m["depth"].header.frame_id))
 
 
 def _replace_image(key: str, pixels: np.ndarray, encoding: str) -> Callable[[dict[str, Any]], None]:
     def mutate(m: dict[str, Any]) -> None:
-        m[key] = image_message(pixels, encoding, stamp_to_ns(m[key].header.stamp), m[key].header.frame_id)
+        m[key] = ros_message(image_message_fields(pixels, encoding, stamp_to_ns(m[key].header.stamp),
+                                                  m[key].header.frame_id))
     return mutate
 
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from byenc_ros.bag_io import read_trial
+from byenc_ros.bag_io import TrialReader
 from byenc_ros.cli.simulate import main as simulate_main
 from byenc_ros.evaluation import GT_FORMAT
 from byenc_ros.sim.scene import PALETTE, RANDOM_URDF_COUNT, generate_scene, random_urdf_asset, world_vertices
@@ -47,7 +47,7 @@ def bag_ids(simulated: Path) -> dict[str, dict[int, int]]:
     largest: dict[str, dict[int, int]] = {}
     for trial in TRIALS:
         largest[trial] = {}
-        for frame in read_trial(simulated / trial):
+        for frame in TrialReader(simulated / trial):
             ids, counts = np.unique(frame.instances[frame.instances > 0], return_counts=True)
             for instance_id, count in zip(ids.tolist(), counts.tolist(), strict=True):
                 largest[trial][instance_id] = max(largest[trial].get(instance_id, 0), count)
@@ -115,7 +115,7 @@ def test_same_seed_same_output(simulated: Path, gt: dict, tmp_path: Path) -> Non
     simulate(tmp_path / "again", 11, add=2, remove=2, **SMALL)
     assert json.loads((tmp_path / "again" / "gt.json").read_text()) == gt
     for trial in TRIALS:
-        first, again = next(read_trial(simulated / trial)), next(read_trial(tmp_path / "again" / trial))
+        first, again = next(iter(TrialReader(simulated / trial))), next(iter(TrialReader(tmp_path / "again" / trial)))
         assert first.stamp_ns == again.stamp_ns
         for name in ("rgb", "depth_m", "instances", "K", "T_world_cam"):
             np.testing.assert_array_equal(getattr(first, name), getattr(again, name))
@@ -265,5 +265,5 @@ def test_cli_writes_trials_and_refuses_to_overwrite(tmp_path: Path,
     assert simulate_main(args) == 0
     printed = capsys.readouterr().out
     assert "reference: 3 frames" in printed and "gt.json" in printed
-    assert sum(1 for _ in read_trial(tmp_path / "cli" / "new")) == 3
+    assert sum(1 for _ in TrialReader(tmp_path / "cli" / "new")) == 3
     assert simulate_main(args) == 2

@@ -155,8 +155,9 @@ def test_early_stopping_ends_at_the_first_validation_without_improvement(scene, 
     config = TrainConfig.from_dict({**TINY, "max_iterations": 40, "val_every": 2, "patience": 1})
     result = train_encoder(points, labels, config, tmp_path)
     val = [r["val_loss"] for r in read_log(result.log_csv_path)]
-    assert all(b < a for a, b in zip(val[:-1], val[1:-1], strict=False))
-    assert result.iterations == 40 or val[-1] >= min(val[:-1])
+    assert all(b < a for a, b in zip(val[:-1], val[1:-1], strict=False))  # each validation before the last improved
+    assert result.iterations < 40, "early stopping never triggered: training ran to max_iterations"
+    assert val[-1] >= min(val[:-1])  # it stopped at the first validation that did not improve
     assert result.iterations == 2 * len(val)
 
 

@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from byenc_ros.bag_io import BagError, TrialReader
 from byenc_ros.bank import BankError
 from byenc_ros.checkpoint import CheckpointError
@@ -38,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--chart", type=Path, help="success bar chart PNG (default next to --output or ./)")
     parser.add_argument("--report", type=Path, help="write success rates as JSON")
     parser.add_argument("--device", default="auto", help="torch device (auto, cpu, cuda)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_trial_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
@@ -48,7 +51,8 @@ def main(argv: list[str] | None = None) -> int:
         for n, model_dir in enumerate(args.model):
             model = SceneModel.load(model_dir, args.device)
             reader = TrialReader(args.bag, topics_from_args(args), args.slop)
-            trial = associate_trial(model, reader, args.k, map_config_from_args(args))
+            frames = tqdm(reader, desc=f"associate {args.bag.name}", unit="frame", disable=args.no_progress)
+            trial = associate_trial(model, frames, args.k, map_config_from_args(args))
             arch = model.embedding.encoder.__class__.__name__
             label = arch if len(args.model) == 1 else f"{arch}[{model_dir.name}]"
             wanted = ([args.method] if n == 0 else []) + (args.methods if gt else [])

@@ -38,6 +38,8 @@ def assignment_table(payload: dict[str, Any]) -> str:
         lines.append(f"{item['new_id']:>8} {reference:>13} {item['score']:>7.3f} {majority:>9} "
                      f"{item['observations']:>13}")
     lines.append(f"unmatched reference ids: {payload['unmatched_reference_ids'] or 'none'}")
+    if "frames" in payload:
+        lines.append(f"frames voted on: {payload['frames']}")
     return "\n".join(lines)
 
 

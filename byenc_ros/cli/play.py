@@ -15,12 +15,13 @@ import rclpy
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
+from tqdm import tqdm
 
 from byenc_ros.bag_io import BagError, bag_topics, iter_bag_messages
 from byenc_ros.nodes.common import reliable_qos, use_fastdds_profile
 from byenc_ros.ros_messages import message_class
 
-DISCOVERY_GRACE_S = 0.5
+DISCOVERY_GRACE_S = 2.0  # 0.5 s lost the first frames now and then on a loaded 2-core machine
 
 
 def wait_for_subscribers(node: Node, publishers: dict, timeout_s: float,
@@ -46,8 +47,8 @@ def wait_for_subscribers(node: Node, publishers: dict, timeout_s: float,
 
 
 def play(node: Node, bag: Path, topics: list[str] | None, rate: float, start_s: float, wait_s: float,
-         qos_depth: int, downstream: Sequence[str] = ()) -> int:
-    """Publish the bag (until Ctrl-C); returns the number of messages published."""
+         qos_depth: int, downstream: Sequence[str] = (), progress: bool = False) -> int:
+    """Publish the bag (until Ctrl-C; with progress, a count on stderr); returns the number of messages published."""
     available = bag_topics(bag)
     wanted = topics or sorted(available)
     unknown = [topic for topic in wanted if topic not in available]
@@ -62,7 +63,7 @@ def play(node: Node, bag: Path, topics: list[str] | None, rate: float, start_s: 
     first_ns: int | None = None
     started = time.monotonic()
     count = 0
-    for message in iter_bag_messages(bag, wanted):
+    for message in tqdm(iter_bag_messages(bag, wanted), desc=f"play {bag.name}", unit="msg", disable=not progress):
         if first_ns is None:
             first_ns = message.log_time_ns
         offset_s = (message.log_time_ns - first_ns) / 1e9 - start_s
@@ -93,6 +94,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--linger", type=float, default=1.0, metavar="S",
                         help="keep running S seconds after the last message so reliable readers get it all")
     parser.add_argument("--qos-depth", type=int, default=10, help="publisher history depth (reliable QoS)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress count")
     args = parser.parse_args(remove_ros_args(["play", *argv])[1:])
     if args.rate <= 0:
         parser.error("--rate must be positive")
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         started = time.monotonic()
         count = play(node, args.bag, args.topics, args.rate, args.start, args.wait_subscribers, args.qos_depth,
-                     args.downstream)
+                     args.downstream, progress=not args.no_progress)
         if not node.context.ok():
             print(f"play: interrupted after {count} messages", file=sys.stderr)
             return 130

@@ -6,8 +6,10 @@ import argparse
 import sys
 from collections import Counter
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from byenc_ros.sim.simulator import DEFAULT_DEPTH_NOISE_M, TRIALS, Realism, SimulationReport, simulate
+if TYPE_CHECKING:
+    from byenc_ros.sim.simulator import SimulationReport
 
 REALISM_FLAGS = {
     "palette": "distinct saturated colours instead of the household palette",
@@ -31,6 +33,12 @@ def summary(report: SimulationReport, out_dir: Path) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        from byenc_ros.sim.simulator import DEFAULT_DEPTH_NOISE_M, TRIALS, Realism, simulate
+    except ModuleNotFoundError as error:  # pybullet and pillow are the optional "sim" extra
+        print(f"simulate: the simulator needs pybullet and pillow (pip install pybullet pillow): {error}",
+              file=sys.stderr)
+        return 2
     parser = argparse.ArgumentParser(prog="simulate", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--seed", type=int, required=True, help="scene seed (same seed, same output)")
@@ -46,6 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--depth-noise", type=float, default=DEFAULT_DEPTH_NOISE_M, metavar="SIGMA",
                         help=f"depth noise sigma at 1 m, grows as z^2 [m] (default {DEFAULT_DEPTH_NOISE_M})")
     parser.add_argument("--easy", action="store_true", help="turn every realism option off")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name, meaning in REALISM_FLAGS.items():
         parser.add_argument(f"--no-{name.replace('_', '-')}", dest=name, action="store_false", help=meaning)
     args = parser.parse_args(argv)
@@ -61,7 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         report = simulate(args.out, args.seed, frames=args.frames, width=args.width, height=args.height,
                           move_fraction=args.move_fraction, add=args.add, remove=args.remove,
-                          depth_noise=args.depth_noise, realism=realism, num_objects=args.objects)
+                          depth_noise=args.depth_noise, realism=realism, num_objects=args.objects,
+                          progress=not args.no_progress)
     except ValueError as error:
         print(f"simulate: {error}", file=sys.stderr)
         return 2

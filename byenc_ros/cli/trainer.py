@@ -7,6 +7,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from tqdm import tqdm
+
 from byenc_ros.bag_io import BagError, TrialReader
 from byenc_ros.checkpoint import CheckpointError
 from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, topics_from_args
@@ -22,7 +24,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", type=Path, help="training config YAML (default config/train_default.yaml)")
     parser.add_argument("--arch", choices=("pointnet", "dgcnn"), help="override the config's backbone")
     parser.add_argument("--device", help="override the config's device (auto, cpu, cuda)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_trial_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
@@ -31,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
     reader = TrialReader(args.bag, topics_from_args(args), args.slop)
     try:
-        summary = train_scene_model(reader, args.out, config, map_config_from_args(args))
+        frames = tqdm(reader, desc="map reference trial", unit="frame", disable=args.no_progress)
+        summary = train_scene_model(frames, args.out, config, map_config_from_args(args))
     except (BagError, CheckpointError, ValueError) as error:
         print(f"trainer: {error}", file=sys.stderr)
         return 2

@@ -73,6 +73,7 @@ class MapperNode(Node):
                                                   keep_observations=False))
         self.topics = {key: getattr(p, f"{key}_topic") for key in FRAME_KEYS}
         self.received = dict.fromkeys(FRAME_KEYS, 0)
+        self.frames_mapped = 0
         self._last_stamp_ns: int | None = None
         self._map_changed = False
         for key, topic in self.topics.items():
@@ -104,11 +105,19 @@ class MapperNode(Node):
         for problem in frame_problems(frame):
             self.problems.warn(f"frame {stamp_ns}: {problem}")
         observations = self.instance_map.integrate(frame)
+        self.frames_mapped += 1
         self._last_stamp_ns = stamp_ns
         self._map_changed = self._map_changed or bool(observations)
         frame_id = matched["color"].header.frame_id or self.params.camera_frame
         self.observations_publisher.publish(
             cloud_message(*observation_cloud(observations, frame.T_world_cam), stamp_ns, frame_id))
+
+    def destroy_node(self) -> None:
+        """Say what was mapped before going away (the first thing to look at when frames seem to be missing)."""
+        received = ", ".join(f"{key} {count}" for key, count in self.received.items())
+        self.get_logger().info(f"{self.frames_mapped} frames mapped, {self.synchronizer.dropped} messages dropped by "
+                               f"the synchroniser; messages received: {received}")
+        super().destroy_node()
 
     def _publish_instance_map(self) -> None:
         if not self._map_changed:
