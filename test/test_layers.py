@@ -106,3 +106,13 @@ def test_rosbags_and_rclpy_builders_give_the_same_contract_messages():
     for key, message in from_bag.items():
         received = deserialize_message(bytes(TYPESTORE.serialize_cdr(message, TOPIC_TYPES[key])), type(from_rclpy[key]))
         assert received == from_rclpy[key], key  # every field (CDR padding bytes may differ)
+
+
+def test_simulate_without_the_optional_simulator_packages_says_what_to_install(tmp_path: Path):
+    code = ("import sys; sys.modules['pybullet'] = None\n"  # as if pybullet were not installed
+            "from byenc_ros.cli import simulate\n"
+            f"sys.exit(simulate.main(['--out', {str(tmp_path / 'scene')!r}, '--seed', '1']))")
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2, result.stderr
+    assert "simulate: the simulator needs pybullet and pillow" in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "scene").exists()

@@ -7,6 +7,7 @@ import sys
 from functools import partial
 from typing import Any
 
+import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -113,10 +114,12 @@ class MapperNode(Node):
             cloud_message(*observation_cloud(observations, frame.T_world_cam), stamp_ns, frame_id))
 
     def destroy_node(self) -> None:
-        """Say what was mapped before going away (the first thing to look at when frames seem to be missing)."""
+        """Say what was mapped before going away (the first thing to look at when frames seem to be missing).
+        Not through the node's logger: after Ctrl-C its context is gone and /rosout cannot take it."""
         received = ", ".join(f"{key} {count}" for key, count in self.received.items())
-        self.get_logger().info(f"{self.frames_mapped} frames mapped, {self.synchronizer.dropped} messages dropped by "
-                               f"the synchroniser; messages received: {received}")
+        rclpy.logging.get_logger("byenc_ros").info(
+            f"{self.get_fully_qualified_name()}: {self.frames_mapped} frames mapped, {self.synchronizer.dropped} "
+            f"messages dropped by the synchroniser; messages received: {received}")
         super().destroy_node()
 
     def _publish_instance_map(self) -> None:
