@@ -7,7 +7,7 @@ give the same assignment offline and live.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +100,7 @@ class AssociationState:
             raise ValueError("at least one reference id is needed")
         self._counts: dict[int, np.ndarray] = {}
         self._observations: dict[int, int] = {}
+        self._distances: dict[int, list[float]] = {}
 
     @property
     def reference_ids(self) -> tuple[int, ...]:
@@ -110,8 +111,10 @@ class AssociationState:
         """Sorted ids of the new instances that have had at least one observation."""
         return tuple(sorted(self._counts))
 
-    def add_votes(self, new_id: int, neighbour_reference_ids: Sequence[int] | np.ndarray) -> None:
-        """Count one observation of new_id whose k nearest bank entries have these reference ids."""
+    def add_votes(self, new_id: int, neighbour_reference_ids: Sequence[int] | np.ndarray,
+                  distances: Sequence[float] | np.ndarray | None = None) -> None:
+        """Count one observation of new_id whose k nearest bank entries have these reference ids (and lie at
+        these embedding distances, kept as their mean for the novelty score)."""
         new_id = int(new_id)
         if new_id < 1:
             raise ValueError(f"new id must be >= 1 (0 means no instance), got {new_id}")
@@ -127,10 +130,16 @@ class AssociationState:
         counts = self._counts.setdefault(new_id, np.zeros(len(self._reference_ids), dtype=np.int64))
         counts += np.bincount(columns, minlength=len(self._reference_ids))
         self._observations[new_id] = self._observations.get(new_id, 0) + 1
+        if distances is not None and len(distances):
+            self._distances.setdefault(new_id, []).append(float(np.mean(np.asarray(distances, np.float64))))
 
     def observations(self, new_id: int) -> int:
         """Number of observations of new_id counted so far (0 if never seen)."""
         return self._observations.get(int(new_id), 0)
+
+    def observation_distances(self, new_id: int) -> list[float]:
+        """Mean kNN embedding distance of each observation of new_id that came with distances."""
+        return list(self._distances.get(int(new_id), []))
 
     def tally(self, new_id: int) -> dict[int, int]:
         """{reference id: votes} with the non-zero counts of new_id, by reference id ({} if never seen)."""
@@ -160,17 +169,19 @@ class AssociationState:
         self,
         other: ScoreMatrix | None = None,
         weight: float = 1.0,
-        min_score: float | None = None,
+        min_score: float | Mapping[int, float] | None = None,
     ) -> Assignment:
         """Hungarian assignment maximising the sum of A = A_BYE + weight * other.
 
         Rows are the new ids with votes plus those of `other` (so other alone gives its own baseline);
-        the matrix may be rectangular: the surplus side stays unmatched. With min_score, a new instance
-        stays unmatched rather than take a pair scoring below it (chosen optimally, not by dropping
-        pairs afterwards); None (default) matches as many pairs as possible, as in the paper."""
+        the matrix may be rectangular: the surplus side stays unmatched. min_score is each row's "new object"
+        option: a new instance stays unmatched rather than take a pair scoring below it (chosen optimally, not
+        by dropping pairs afterwards); one number for every row, or {new id: score} (rows not in it have no
+        such option; float("inf"): the row never matches); None (default) matches as many pairs as possible,
+        as in the paper."""
         if not np.isfinite(weight) or weight < 0:
             raise ValueError(f"weight must be finite and >= 0, got {weight}")
-        if min_score is not None and not np.isfinite(min_score):
+        if isinstance(min_score, int | float) and not np.isfinite(min_score):
             raise ValueError(f"min_score must be finite, got {min_score}")
         bye = self.probabilities()
         if other is not None:
@@ -187,8 +198,17 @@ class AssociationState:
         if min_score is None:
             rows, cols = linear_sum_assignment(combined, maximize=True)
         else:
-            # One "stay unmatched" column per row, worth just under min_score (a tie goes to the real pair).
-            stay = np.full((n_new, n_new), np.nextafter(min_score, -np.inf))
+            # One "stay unmatched" column per row, worth just under its min score (a tie goes to the real pair);
+            # "never matches" is worth more than all real pairs together, "no such option" less than none.
+            per_row = (min_score if isinstance(min_score, Mapping)
+                       else dict.fromkeys(new_ids.tolist(), float(min_score)))
+            bound = float(np.abs(combined).sum()) + 1.0
+            stay = np.full((n_new, n_new), -bound)
+            for row, new_id in enumerate(new_ids.tolist()):
+                if new_id in per_row:
+                    stay[row, row] = min(np.nextafter(float(per_row[new_id]), -np.inf), bound)
+            if not isinstance(min_score, Mapping):
+                stay[:] = stay.diagonal().max(initial=-bound)
             rows, cols = linear_sum_assignment(np.hstack([combined, stay]), maximize=True)
             real = cols < n_ref
             rows, cols = rows[real], cols[real]

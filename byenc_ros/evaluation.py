@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from byenc_ros.association import Assignment
+from byenc_ros.open_world import ChangeReport
 
 GT_FORMAT = "byenc-gt/1"
 
@@ -101,4 +102,169 @@ def draw_success_chart(reports: list[SuccessReport], path: Path, title: str) -> 
     axes.legend(fontsize=8, loc="lower right")
     figure.tight_layout()
     figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+@dataclass
+class Detection:
+    """True / false positives and false negatives of one yes-no decision (added, removed)."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+
+    def add(self, predicted: set[int], actual: set[int]) -> None:
+        self.tp += len(predicted & actual)
+        self.fp += len(predicted - actual)
+        self.fn += len(actual - predicted)
+
+    @property
+    def precision(self) -> float:
+        return self.tp / (self.tp + self.fp) if self.tp + self.fp else 1.0
+
+    @property
+    def recall(self) -> float:
+        return self.tp / (self.tp + self.fn) if self.tp + self.fn else 1.0
+
+    @property
+    def f1(self) -> float:
+        p, r = self.precision, self.recall
+        return 2 * p * r / (p + r) if p + r else 0.0
+
+
+@dataclass
+class OpenWorldReport:
+    """Open-world quality of one method: added / removed detection, moved vs unchanged, relocalisation.
+
+    added: new instances seen only in the new trial (added, or hidden from the reference trajectory) are the
+    positives, predicted = no reference id; removed: reference objects taken away (not those that are still
+    there but unseen) are the positives, predicted = removed_reference_ids. moved: over the objects matched to
+    their true reference object. Relocalisation as in Living Scenes, over the correctly matched moved objects:
+    RTE = distance between the predicted and the true motion of the reference centroid, RRE = angle of
+    R_pred^T R_true."""
+
+    method: str
+    added: Detection = field(default_factory=Detection)
+    removed: Detection = field(default_factory=Detection)
+    moved_correct: int = 0
+    moved_total: int = 0
+    displacement_errors_m: list[float] = field(default_factory=list)
+    rte_m: list[float] = field(default_factory=list)
+    rre_deg: list[float] = field(default_factory=list)
+
+    def merge(self, other: OpenWorldReport) -> None:
+        for mine, theirs in ((self.added, other.added), (self.removed, other.removed)):
+            mine.tp, mine.fp, mine.fn = mine.tp + theirs.tp, mine.fp + theirs.fp, mine.fn + theirs.fn
+        self.moved_correct += other.moved_correct
+        self.moved_total += other.moved_total
+        self.displacement_errors_m += other.displacement_errors_m
+        self.rte_m += other.rte_m
+        self.rre_deg += other.rre_deg
+
+    @property
+    def relocalised(self) -> float:
+        """Recall at (10 cm, 10 deg) over the correctly matched moved objects."""
+        hits = sum(t <= 0.10 and r <= 10.0 for t, r in zip(self.rte_m, self.rre_deg, strict=True))
+        return hits / len(self.rte_m) if self.rte_m else 0.0
+
+
+def true_motion(item: dict) -> np.ndarray:
+    """(4, 4) gt motion of a gt object (upright: yaw about world z, then translation)."""
+    yaw = np.radians(item["motion"]["yaw_deg"])
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = item["motion"]["translation"]
+    return T
+
+
+def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, method: str) -> OpenWorldReport:
+    """Score an assignment's open-world report against gt.json (see OpenWorldReport)."""
+    report = OpenWorldReport(method)
+    seen_new = {o["new_id"] for o in gt["objects"]} | set(gt["added"]) | set(gt["hidden_in_reference"])
+    predicted_added = {n for n in seen_new if n in changes.objects and changes.objects[n].reference_id is None}
+    report.added.add(predicted_added, set(gt["added"]) | set(gt["hidden_in_reference"]))
+    report.removed.add(set(changes.removed_reference_ids), set(gt["removed"]))
+    for item in gt["objects"]:
+        change = changes.objects.get(item["new_id"])
+        if change is None or assignment.reference_of(item["new_id"]) != item["reference_id"]:
+            continue
+        if change.status in ("moved", "unchanged"):
+            report.moved_total += 1
+            report.moved_correct += int(change.moved == item["moved"])
+        true_displacement = float(np.linalg.norm(np.subtract(item["new_position"], item["reference_position"])))
+        if change.displacement_m is not None:
+            report.displacement_errors_m.append(abs(change.displacement_m - true_displacement))
+        if item["moved"] and change.motion is not None and change.reference_position is not None:
+            truth, centre = true_motion(item), change.reference_position
+            predicted = change.motion.transform
+            report.rte_m.append(float(np.linalg.norm(predicted[:3, :3] @ centre + predicted[:3, 3]
+                                                     - truth[:3, :3] @ centre - truth[:3, 3])))
+            cosine = (np.trace(predicted[:3, :3].T @ truth[:3, :3]) - 1.0) / 2.0
+            report.rre_deg.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
+    return report
+
+
+def open_world_table(reports: list[OpenWorldReport]) -> str:
+    """Methods as rows: added and removed P / R / F1, moved accuracy, median errors, relocalisation recall."""
+    def median(values: list[float], scale: float = 1.0) -> str:
+        return f"{scale * float(np.median(values)):.1f}" if values else "-"
+
+    width = max(16, *(len(r.method) + 2 for r in reports))
+    lines = [f"{'':<{width}} {'added P/R/F1':>18} {'removed P/R/F1':>18} {'moved acc':>12} {'disp err cm':>12} "
+             f"{'RTE cm':>7} {'RRE deg':>8} {'@10cm,10deg':>12}"]
+    for r in reports:
+        def prf(d: Detection) -> str:
+            return f"{d.precision:.2f}/{d.recall:.2f}/{d.f1:.2f}"
+        moved = f"{r.moved_correct}/{r.moved_total}" if r.moved_total else "-"
+        lines.append(f"{r.method:<{width}} {prf(r.added):>18} {prf(r.removed):>18} {moved:>12} "
+                     f"{median(r.displacement_errors_m, 100):>12} {median(r.rte_m, 100):>7} {median(r.rre_deg):>8} "
+                     f"{(f'{r.relocalised:.2f} ({len(r.rte_m)})' if r.rte_m else '-'):>12}")
+    return "\n".join(lines)
+
+
+def draw_changes_map(reference_clouds: dict[int, np.ndarray], new_clouds: dict[int, np.ndarray],
+                     changes: ChangeReport, path: Path, title: str) -> None:
+    """Top-down picture of both trials: reference objects in light grey, new objects coloured by status
+    (unchanged grey, moved orange with an arrow from the old place, added blue), removed reference objects
+    crossed out in red, unseen ones marked '?'."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"unchanged": "0.45", "moved": "tab:orange", "added": "tab:blue", "unknown": "tab:purple"}
+    figure, axes = plt.subplots(figsize=(8, 8))
+    for cloud in reference_clouds.values():
+        axes.scatter(cloud[::4, 0], cloud[::4, 1], s=1, c="0.85", linewidths=0)
+    for new_id, change in changes.objects.items():
+        cloud = new_clouds.get(new_id)
+        if cloud is None:
+            continue
+        axes.scatter(cloud[::4, 0], cloud[::4, 1], s=2, c=colours[change.status], linewidths=0)
+        x, y = cloud[:, 0].mean(), cloud[:, 1].mean()
+        axes.annotate(f"{new_id}->{change.reference_id if change.reference_id is not None else 'new'}", (x, y),
+                      fontsize=6, ha="center", va="bottom")
+        if change.moved and change.reference_position is not None:
+            old = change.reference_position
+            axes.annotate("", (x, y), (old[0], old[1]),
+                          arrowprops={"arrowstyle": "->", "color": "tab:orange", "lw": 1.2})
+    for reference_id in (*changes.removed_reference_ids, *changes.unseen_reference_ids):
+        cloud = reference_clouds.get(reference_id)
+        if cloud is None:
+            continue
+        x, y = cloud[:, 0].mean(), cloud[:, 1].mean()
+        removed = reference_id in changes.removed_reference_ids
+        axes.scatter([x], [y], marker="x" if removed else "$?$", s=120, c="tab:red" if removed else "0.3")
+        axes.annotate(f"{reference_id} {'removed' if removed else 'unseen'}", (x, y), fontsize=6, ha="center",
+                      va="top", color="tab:red" if removed else "0.3")
+    handles = [plt.Line2D([], [], ls="", marker="o", color=c, label=s) for s, c in colours.items() if s != "unknown"]
+    handles += [plt.Line2D([], [], ls="", marker="o", color="0.85", label="reference trial"),
+                plt.Line2D([], [], ls="", marker="x", color="tab:red", label="removed")]
+    axes.legend(handles=handles, fontsize=8, loc="upper right")
+    axes.set_aspect("equal")
+    axes.set_xlabel("x [m]")
+    axes.set_ylabel("y [m]")
+    axes.set_title(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=120)
     plt.close(figure)

@@ -19,6 +19,7 @@ from byenc_ros.frames import Frame, Observation
 OBSERVATIONS_FORMAT = "byenc-observations/1"
 MAP_FORMAT = "byenc-instance-map/1"
 INSTANCES_NAME = "instances.npz"
+MAP_DIR = "map"  # the reference map's folder in a model directory (byenc_ros.scene_model)
 OBSERVATIONS_NAME = "observations.npz"
 
 

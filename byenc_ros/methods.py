@@ -60,10 +60,10 @@ def provider_scores(provider: ScoreProvider, new_clouds: dict[int, np.ndarray],
     return provider.score_matrix(usable_clouds(new_clouds), usable_clouds(reference_clouds))
 
 
-def majority_assignment(state: AssociationState) -> Assignment:
-    """The paper's BYE-only rule: each new instance takes its majority reference id (may repeat)."""
+def majority_assignment(state: AssociationState, novel: frozenset[int] = frozenset()) -> Assignment:
+    """The paper's BYE-only rule: each new instance takes its majority reference id (may repeat); novel ones none."""
     shares = state.probabilities()
-    matches = {new_id: state.majority(new_id) for new_id in state.new_ids}
+    matches = {new_id: state.majority(new_id) for new_id in state.new_ids if new_id not in novel}
     matches = {n: r for n, r in matches.items() if r is not None}
     return Assignment(
         new_ids=state.new_ids, reference_ids=state.reference_ids,
@@ -74,11 +74,13 @@ def majority_assignment(state: AssociationState) -> Assignment:
 
 
 def method_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None,
-                      weight: float = 1.0) -> Assignment:
+                      weight: float = 1.0, novel: frozenset[int] = frozenset()) -> Assignment:
     """The assignment of a method from the vote tallies and, for a provider method, A_other (None: not yet
-    scored, the votes alone decide)."""
+    scored, the votes alone decide). New instances in `novel` (byenc_ros.open_world.novel_ids) take their
+    "new object" option: no reference id; a provider alone has no votes, hence no novelty, and ignores it."""
     if method.name == "bye-majority":
-        return majority_assignment(state)
+        return majority_assignment(state, novel)
     if not method.votes:
         return AssociationState(state.reference_ids).assign(other)
-    return state.assign(other if method.provider else None, weight=weight)
+    return state.assign(other if method.provider else None, weight=weight,
+                        min_score=dict.fromkeys(novel, float("inf")) if novel else None)

@@ -18,16 +18,20 @@ from byenc_ros.conversions import ns_to_stamp
 from byenc_ros.frames import Frame
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.methods import method_assignment, method_provider, parse_method, provider_scores
+from byenc_ros.novelty import NoveltyThreshold
+from byenc_ros.open_world import DEFAULT_MOVED_THRESHOLD_M, ChangeReport, describe_changes, novel_ids
 from byenc_ros.scene_model import SceneModel
+from byenc_ros.visibility import PlaceChecker, place_config
 from byenc_ros.wire import associations_payload
 
 
 @dataclass
 class TrialAssociation:
-    """Vote tallies of a new trial and its instance map."""
+    """Vote tallies of a new trial, its instance map, and what it showed of the reference objects' old places."""
 
     state: AssociationState
     instance_map: InstanceMap
+    places: PlaceChecker
     frames: int = 0
     last_stamp_ns: int = 0
 
@@ -35,14 +39,16 @@ class TrialAssociation:
 def associate_trial(
     model: SceneModel, frames: Iterable[Frame], k: int = DEFAULT_K, map_config: MapConfig = MapConfig()
 ) -> TrialAssociation:
-    """Vote every observation of the new trial, frame by frame."""
+    """Vote every observation of the new trial, frame by frame, and check the reference objects' old places."""
     result = TrialAssociation(AssociationState(model.bank.reference_ids),
-                              InstanceMap(replace(map_config, keep_observations=False)))
+                              InstanceMap(replace(map_config, keep_observations=False)),
+                              PlaceChecker(model.reference_clouds, place_config(map_config)))
     for frame in frames:
+        result.places.update(frame)
         observations = result.instance_map.integrate(frame)
-        neighbour_ids, _ = model.neighbours([o.points for o in observations], k)
-        for observation, ids in zip(observations, neighbour_ids, strict=True):
-            result.state.add_votes(observation.instance_id, ids)
+        neighbour_ids, distances = model.neighbours([o.points for o in observations], k)
+        for observation, ids, dists in zip(observations, neighbour_ids, distances, strict=True):
+            result.state.add_votes(observation.instance_id, ids, dists)
         result.frames += 1
         result.last_stamp_ns = frame.stamp_ns
     return result
@@ -54,16 +60,26 @@ def assign(
     reference_clouds: dict[int, np.ndarray],
     weight: float = 1.0,
     clip_checkpoint: str | os.PathLike[str] | None = None,
+    novelty: NoveltyThreshold | None = None,
 ) -> Assignment:
-    """Final assignment of one method (see byenc_ros.methods) for a trial."""
+    """Final assignment of one method (see byenc_ros.methods) for a trial; with a novelty threshold, new
+    instances that are none of the reference objects take no reference id (open world)."""
     parsed = parse_method(method)
     provider = method_provider(parsed, clip_checkpoint)
     other = None if provider is None else provider_scores(provider, trial.instance_map.instance_clouds(),
                                                           reference_clouds)
-    return method_assignment(parsed, trial.state, other, weight)
+    return method_assignment(parsed, trial.state, other, weight, novel_ids(trial.state, novelty))
 
 
-def trial_payload(trial: TrialAssociation, method: str, assignment: Assignment, final: bool = True) -> dict:
+def trial_changes(trial: TrialAssociation, assignment: Assignment, reference_clouds: dict[int, np.ndarray],
+                  moved_threshold_m: float = DEFAULT_MOVED_THRESHOLD_M) -> ChangeReport:
+    """The open-world report (moved / added / removed / unseen) of a trial's assignment."""
+    return describe_changes(trial.state, assignment, trial.instance_map.instance_clouds(), reference_clouds,
+                            trial.places.evidence, moved_threshold_m, trial.places.config)
+
+
+def trial_payload(trial: TrialAssociation, method: str, assignment: Assignment, changes: ChangeReport | None = None,
+                  final: bool = True) -> dict:
     """The associations payload (msg_schemas/associations.schema.json) of a trial's assignment."""
     return associations_payload(trial.state, *ns_to_stamp(trial.last_stamp_ns), final=final, method=method,
-                                assignment=assignment, frames=trial.frames)
+                                assignment=assignment, frames=trial.frames, changes=changes)

@@ -14,10 +14,9 @@ import numpy as np
 
 from byenc_ros.bank import MemoryBank
 from byenc_ros.checkpoint import CHECKPOINT_NAME, EmbeddingModel
-from byenc_ros.mapping import INSTANCES_NAME, load_instance_clouds
+from byenc_ros.mapping import INSTANCES_NAME, MAP_DIR, load_instance_clouds
 
 BANK_NAME = "bank.npz"
-MAP_DIR = "map"
 
 
 @dataclass(frozen=True)

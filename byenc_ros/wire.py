@@ -15,7 +15,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import jsonschema
 import numpy as np
@@ -24,6 +24,10 @@ from byenc_ros.association import Assignment, AssociationState
 from byenc_ros.conversions import point_fields, read_point_fields
 from byenc_ros.frames import Observation
 from byenc_ros.resources import resource_path
+from byenc_ros.visibility import PlaceEvidence
+
+if TYPE_CHECKING:  # the open-world report; imported only for its type (it pulls in the score providers)
+    from byenc_ros.open_world import ChangeReport
 
 OBSERVATIONS_TOPIC = "byenc/observations"
 INSTANCES_TOPIC = "byenc/instances"
@@ -31,6 +35,7 @@ VOTES_TOPIC = "byenc/votes"
 ASSOCIATIONS_TOPIC = "byenc/associations"
 MARKERS_TOPIC = "byenc/association_markers"
 FINALIZE_SERVICE = "byenc/finalize"
+PLACE_CHECKS_TOPIC = "byenc/place_checks"
 
 CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "rgb", "instance_id"],
                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u4"],
@@ -38,9 +43,10 @@ CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "rgb", "instance_id"],
 CLOUD_FIELDS = point_fields(CLOUD_DTYPE)  # (name, offset, datatype, count)
 CLOUD_POINT_STEP = CLOUD_DTYPE.itemsize
 
-SCHEMA_NAMES = ("associations", "votes")
+SCHEMA_NAMES = ("associations", "votes", "place_checks")
 VOTES_SCHEMA = "byenc_ros/votes/1"
 ASSOCIATIONS_SCHEMA = "byenc_ros/associations/1"
+PLACE_CHECKS_SCHEMA = "byenc_ros/place_checks/1"
 
 
 def pack_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> np.ndarray:
@@ -261,10 +267,12 @@ def associations_payload(
     method: str,
     assignment: Assignment | None = None,
     frames: int | None = None,
+    changes: ChangeReport | None = None,
 ) -> dict[str, Any]:
     """The associations payload (msg_schemas/associations.schema.json) of an assignment of `state`
     (default: state.assign()). Extra fields: per object "probabilities" (non-zero vote shares); "frames"
-    (frames voted on) when given."""
+    (frames voted on) when given; with the open-world report of the assignment, per object its status,
+    positions and rigid motion, and the removed / unseen reference ids."""
     if not (isinstance(stamp_sec, int | np.integer) and isinstance(stamp_nanosec, int | np.integer)):
         raise ValueError(f"stamp must be integers, got {stamp_sec!r}, {stamp_nanosec!r}")
     if stamp_sec < 0 or not 0 <= stamp_nanosec < 1_000_000_000:
@@ -285,6 +293,7 @@ def associations_payload(
             "votes": {str(ref): count for ref, count in votes.items()},
             "observations": state.observations(new_id),
             "probabilities": {str(ref): count / total for ref, count in votes.items()},
+            **(changes.objects[new_id].to_payload() if changes is not None else {}),
         })
     payload = {
         "schema": ASSOCIATIONS_SCHEMA,
@@ -296,6 +305,9 @@ def associations_payload(
     }
     if frames is not None:
         payload["frames"] = int(frames)
+    if changes is not None:
+        payload["removed_reference_ids"] = [int(i) for i in changes.removed_reference_ids]
+        payload["unseen_reference_ids"] = [int(i) for i in changes.unseen_reference_ids]
     return payload
 
 
@@ -309,3 +321,20 @@ def parse_associations(text: str | bytes) -> dict[str, Any]:
         raise PayloadError(f"associations payload is not UTF-8 text: {exc}") from exc
     validate(payload, "associations")
     return payload
+
+
+def place_checks_payload(evidence: PlaceEvidence, frames: int, stamp_ns: int) -> dict[str, Any]:
+    """The place checks payload (msg_schemas/place_checks.schema.json) of the evidence so far."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return {"schema": PLACE_CHECKS_SCHEMA, "stamp": {"sec": sec, "nanosec": nanosec}, "frames": int(frames),
+            **evidence.to_payload()}
+
+
+def parse_place_checks(text: str | bytes) -> PlaceEvidence:
+    """Parse and validate a byenc/place_checks JSON string; PayloadError says what is wrong."""
+    try:
+        payload = json.loads(text, parse_constant=_reject_constant)
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise PayloadError(f"place checks payload is not valid JSON: {exc}") from exc
+    validate(payload, "place_checks")
+    return PlaceEvidence.from_payload(payload)

@@ -40,6 +40,10 @@
     instance_map_period_s: 1.0
     # frame id of the instance map (the frame of the camera poses)
     world_frame: "map"
+    # trained scene model directory: with it, every frame also checks the reference objects' old places (free / occupied, for removed vs unseen); empty: no checks
+    model_dir: ""
+    # output: place checks so far (JSON), latched, with the instance map
+    place_checks_topic: "byenc/place_checks"
     # frame id of the observations when the colour image has none
     camera_frame: "camera_color_optical_frame"
     # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
@@ -88,6 +92,12 @@
     publish_rate_hz: 20.0
     # publish the final assignment after this long without votes [s] (range [0.1, 86400.0])
     idle_timeout_s: 5.0
+    # open world: new instances that are none of the reference objects (novelty score above the threshold calibrated on the reference bank) take no reference id
+    novelty: true
+    # a matched object whose registered motion carries its centroid farther than this is moved [m] (range [0.0, 100.0])
+    moved_threshold_m: 0.1
+    # input: the mapper's checks of the reference objects' old places (removed vs unseen)
+    place_checks_topic: "byenc/place_checks"
     # frame id of the markers
     world_frame: "map"
     # history depth of the reliable votes subscription (range [1, 1000])

@@ -13,13 +13,14 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(
 started=$(date +%s)
 mkdir -p "$OUT/eval"
 
-echo "== 1/4 simulate (seed $SEED): two trials of 150 frames -> $OUT/scene"
+echo "== 1/4 simulate (seed $SEED): two trials of 150 frames, 2 objects added and 2 removed between them -> $OUT/scene"
 [ -f "$OUT/scene/gt.json" ] || $PY -m byenc_ros.cli.simulate --out "$OUT/scene" --seed "$SEED" --frames 150
 echo "== 2/4 trainer (PointNet, config/train_default.yaml) -> $OUT/model"
 [ -f "$OUT/model/bank.npz" ] || $PY -m byenc_ros.cli.trainer --bag "$OUT/scene/reference" --out "$OUT/model"
 echo "== 3/4 evaluate (offline) -> $OUT/eval"
 $PY -m byenc_ros.cli.evaluate --model "$OUT/model" --bag "$OUT/scene/new" --gt "$OUT/scene/gt.json" \
-  --output "$OUT/eval/associations.json" --chart "$OUT/eval/success.png" | tee "$OUT/eval/evaluate.txt"
+  --output "$OUT/eval/associations.json" --chart "$OUT/eval/success.png" --map-png "$OUT/eval/changes.png" \
+  | tee "$OUT/eval/evaluate.txt"
 
 echo "== 4/4 live: mapper, encoder, association nodes + play the new trial at 1x + listen on byenc/associations"
 # Separate processes, as `ros2 run byenc_ros <node>` starts them: the one-process `pipeline` falls
@@ -46,13 +47,14 @@ echo
 echo "== live final assignment (a byenc/associations subscriber's view, $OUT/live_associations.json)"
 cat "$OUT/listen.txt"
 echo
-echo "== offline success rates against gt ($OUT/eval/evaluate.txt)"
+echo "== offline success rates and open-world scores against gt ($OUT/eval/evaluate.txt)"
 sed -n '/^ \{10,\}/,$p' "$OUT/eval/evaluate.txt" | grep -v '^wrote'
 echo
 echo "== pictures"
 echo "   reference instance map (top down): $OUT/model/map/instance_map.png"
 echo "   training loss curve:               $OUT/model/loss_curve.png"
 echo "   success per method and hard case:  $OUT/eval/success.png"
+echo "   what changed (top down, both trials): $OUT/eval/changes.png (moved: arrows, added: blue, removed: x)"
 echo
 echo "== the live topics (ROS_DOMAIN_ID=$ROS_DOMAIN_ID)"
 echo "   start the nodes as in step 4 (or: ros2 launch byenc_ros byenc.launch.xml model_dir:=$OUT/model),"

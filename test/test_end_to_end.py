@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from ros_helpers import NodeProcess, Probe, environment, installed, ros_environment, stop_all
@@ -65,7 +66,7 @@ SETUPS = (
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("scene")
-    simulate(out, 5, frames=50, width=160, height=120, num_objects=10)
+    simulate(out, 5, frames=50, width=160, height=120, num_objects=10, add=1, remove=1)
     return out
 
 
@@ -186,6 +187,20 @@ def test_final_assignment_equals_the_offline_evaluation(live: LiveRun, offline: 
     assert {o["new_id"]: o["observations"] for o in final["objects"]} == \
         {o["new_id"]: o["observations"] for o in offline["objects"]}
     assert final["unmatched_reference_ids"] == offline["unmatched_reference_ids"]
+    # the open-world fields, from the same core function: statuses and sets exactly, geometry up to float32 clouds
+    for key in ("removed_reference_ids", "unseen_reference_ids"):
+        assert final[key] == offline[key], key
+    live_objects, offline_objects = ({o["new_id"]: o for o in p["objects"]} for p in (final, offline))
+    for new_id, expected in offline_objects.items():
+        got = live_objects[new_id]
+        assert (got["status"], got["moved"]) == (expected["status"], expected["moved"]), new_id
+        for key in ("position", "reference_position"):
+            assert (got[key] is None) == (expected[key] is None), (new_id, key)
+            if expected[key] is not None:
+                np.testing.assert_allclose(got[key], expected[key], atol=1e-3)
+        if expected["transform"] is not None:
+            np.testing.assert_allclose(got["transform"]["translation"], expected["transform"]["translation"],
+                                       atol=0.01)
     assert len(final["objects"]) >= 3 and any(o["reference_id"] is not None for o in final["objects"])
 
 

@@ -115,7 +115,7 @@ def test_markers_label_each_new_object_and_link_it_to_its_reference():
         {"new_id": 6, "reference_id": 9, "score": 0.5},  # no centroid yet: nothing to draw
     ]}
     markers = association_markers(payload, {4: np.array([1.0, 2.0, 0.5]), 5: np.zeros(3)},
-                                  {9: np.array([-1.0, 0.0, 0.3])}, "map").markers
+                                  {9: np.array([-1.0, 0.0, 0.3])}, {}, "map").markers
     assert markers[0].action == Marker.DELETEALL
     labels = {m.id: m for m in markers if m.ns == "labels"}
     links = {m.id: m for m in markers if m.ns == "links"}
@@ -123,6 +123,30 @@ def test_markers_label_each_new_object_and_link_it_to_its_reference():
     assert labels[4].text.startswith("4 -> 9") and labels[5].text.startswith("5 -> ?")
     assert [(p.x, p.y, p.z) for p in links[4].points] == [(1.0, 2.0, 0.5), (-1.0, 0.0, 0.3)]
     assert all(m.header.frame_id == "map" for m in markers)
+
+
+def test_final_markers_show_moves_as_arrows_added_in_colour_and_removed_as_ghost_boxes():
+    payload = {"stamp": {"sec": 3, "nanosec": 5}, "removed_reference_ids": [8], "objects": [
+        {"new_id": 4, "reference_id": 9, "score": 0.75, "status": "moved"},
+        {"new_id": 5, "reference_id": None, "score": 0.0, "status": "added"},
+        {"new_id": 6, "reference_id": 7, "score": 0.9, "status": "unchanged"},
+    ]}
+    ghost = np.array([[0.0, 0.0, 0.0, 0.5, 0.5, 0.5], [0.2, 0.1, 0.3, 0.5, 0.5, 0.5]])
+    markers = association_markers(payload, {4: np.array([1.0, 2.0, 0.5]), 5: np.zeros(3), 6: np.ones(3)},
+                                  {9: np.array([-1.0, 0.0, 0.3]), 7: np.ones(3), 8: np.zeros(3)}, {8: ghost},
+                                  "map").markers
+    by_ns = {}
+    for m in markers[1:]:
+        by_ns.setdefault(m.ns, {})[m.id] = m
+    assert sorted(by_ns) == ["labels", "moves", "removed"] and sorted(by_ns["moves"]) == [4]
+    arrow = by_ns["moves"][4]
+    assert arrow.type == Marker.ARROW and [(p.x, p.y, p.z) for p in arrow.points] == [(-1.0, 0.0, 0.3), (1.0, 2.0, 0.5)]
+    labels = by_ns["labels"]
+    assert labels[5].text.startswith("5 -> new") and labels[5].color != labels[4].color != labels[6].color
+    box = by_ns["removed"][8]
+    assert box.type == Marker.CUBE and box.color.a < 1.0
+    assert (box.pose.position.x, box.pose.position.y, box.pose.position.z) == pytest.approx((0.1, 0.05, 0.15))
+    assert (box.scale.x, box.scale.y, box.scale.z) == pytest.approx((0.2, 0.1, 0.3))
 
 
 def test_message_class_resolves_bag_type_names():

@@ -25,7 +25,8 @@ TINY_TRAINING = {"arch": "pointnet", "num_points": 128, "batch_size": 32, "max_i
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("scene")
     # no near-duplicate groups: at 160x120 the 1-2.5 cm parts that tell copies apart are a pixel or two
-    simulate(out, seed=12, frames=36, width=160, height=120, num_objects=14, realism=Realism(near_duplicates=False))
+    simulate(out, seed=12, frames=36, width=160, height=120, num_objects=14, realism=Realism(near_duplicates=False),
+             add=0, remove=0)
     return out
 
 

@@ -339,11 +339,13 @@ def test_finalize_service_publishes_the_final_assignment_and_markers(association
         "a final associations message")[-1]
     reference_id = {o["new_id"]: o["reference_id"] for o in final["objects"]}[41]
     assert reference_id in REFERENCE_IDS
-    link = probe.wait_until(lambda: [m for m in markers[-1].markers if m.ns == "links" and m.id == 41], TIMEOUT_S,
-                            "the link marker of new object 41")[0]
+    # the reference cubes lie metres away from object 41: the final message calls it moved, drawn as an arrow
+    assert {o["new_id"]: o["status"] for o in final["objects"]}[41] == "moved"
+    arrow = probe.wait_until(lambda: [m for m in markers[-1].markers if m.ns == "moves" and m.id == 41], TIMEOUT_S,
+                             "the arrow marker of new object 41")[0]
     reference_centre = MemoryBank.load(model_dir / BANK_NAME).centroids[reference_id]
-    np.testing.assert_allclose([link.points[0].x, link.points[0].y, link.points[0].z], centre, atol=0.01)
-    np.testing.assert_allclose([link.points[1].x, link.points[1].y, link.points[1].z], reference_centre)
+    np.testing.assert_allclose([arrow.points[0].x, arrow.points[0].y, arrow.points[0].z], reference_centre)
+    np.testing.assert_allclose([arrow.points[1].x, arrow.points[1].y, arrow.points[1].z], centre, atol=0.01)
 
 
 @pytest.mark.parametrize("module, parameters, text", [

@@ -20,7 +20,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_load_schema_from_the_source_tree() -> None:
-    for name in ("associations", "votes"):
+    for name in ("associations", "votes", "place_checks"):
         schema = load_schema(name)
         assert schema == json.loads((REPO / "msg_schemas" / f"{name}.schema.json").read_text())
         assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"

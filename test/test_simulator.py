@@ -14,7 +14,15 @@ from byenc_ros.bag_io import TrialReader
 from byenc_ros.cli.simulate import main as simulate_main
 from byenc_ros.evaluation import GT_FORMAT
 from byenc_ros.sim.scene import PALETTE, RANDOM_URDF_COUNT, generate_scene, random_urdf_asset, world_vertices
-from byenc_ros.sim.simulator import MIN_SEEN_PIXELS, TRIALS, Realism, SceneSimulator, SimConfig, simulate
+from byenc_ros.sim.simulator import (
+    MIN_SEEN_PIXELS,
+    TRIALS,
+    Realism,
+    SceneSimulator,
+    SimConfig,
+    body_motion,
+    simulate,
+)
 
 SMALL = {"frames": 16, "width": 200, "height": 150, "num_objects": 12}
 GT_TAGS = {"near_duplicate", "thin", "occluded"}
@@ -55,7 +63,7 @@ def bag_ids(simulated: Path) -> dict[str, dict[int, int]]:
 
 
 def test_gt_json_format(gt: dict) -> None:
-    assert set(gt) == {"format", "scene_seed", "objects", "added", "removed"}
+    assert set(gt) == {"format", "scene_seed", "objects", "added", "removed", "hidden_in_reference", "hidden_in_new"}
     assert gt["format"] == GT_FORMAT and gt["scene_seed"] == 11
     assert gt["objects"], "no object seen in both trials"
     for obj in gt["objects"]:
@@ -77,8 +85,8 @@ def test_instance_ids_never_coincide_across_trials(gt: dict, bag_ids: dict[str, 
 
 def test_gt_labels_every_seen_id_once(gt: dict, bag_ids: dict[str, dict[int, int]]) -> None:
     seen = {trial: {i for i, n in bag_ids[trial].items() if n >= MIN_SEEN_PIXELS} for trial in TRIALS}
-    reference_ids = [obj["reference_id"] for obj in gt["objects"]] + gt["removed"]
-    new_ids = [obj["new_id"] for obj in gt["objects"]] + gt["added"]
+    reference_ids = [obj["reference_id"] for obj in gt["objects"]] + gt["removed"] + gt["hidden_in_new"]
+    new_ids = [obj["new_id"] for obj in gt["objects"]] + gt["added"] + gt["hidden_in_reference"]
     assert len(set(reference_ids)) == len(reference_ids) and len(set(new_ids)) == len(new_ids)
     assert set(reference_ids) == seen["reference"]
     assert set(new_ids) == seen["new"]
@@ -109,6 +117,22 @@ def test_added_and_removed_objects_are_labelled() -> None:
     assert seen_added <= set(gt["added"]) and seen_removed <= set(gt["removed"])
     names = {obj["name"] for obj in gt["objects"]}
     assert not names & {scene.objects[i].name for i in scene.added | scene.removed}
+    assert set(gt["added"]) == seen_added and set(gt["removed"]) == seen_removed  # hidden ones are apart
+    hidden = {ids["new"][i] for i in range(len(scene.objects)) if i not in scene.added
+              and stats["new"].max_pixels.get(i, 0) >= MIN_SEEN_PIXELS
+              and stats["reference"].max_pixels.get(i, 0) < MIN_SEEN_PIXELS}
+    assert set(gt["hidden_in_reference"]) == hidden
+
+
+def test_gt_motion_carries_an_object_from_its_reference_pose_to_its_new_one() -> None:
+    scene = generate_scene(np.random.default_rng(3), num_objects=12, move_fraction=1.0)
+    for index in sorted(scene.moved)[:4]:
+        obj, before, after = scene.objects[index], scene.poses["reference"][index], scene.poses["new"][index]
+        motion = body_motion(before, after)
+        yaw = np.radians(motion["yaw_deg"])
+        R = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+        moved = world_vertices(obj, before) @ R.T + motion["translation"]
+        np.testing.assert_allclose(moved, world_vertices(obj, after), atol=1e-4)
 
 
 def test_same_seed_same_output(simulated: Path, gt: dict, tmp_path: Path) -> None:

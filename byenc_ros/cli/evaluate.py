@@ -13,9 +13,19 @@ from byenc_ros.bag_io import BagError, TrialReader
 from byenc_ros.bank import BankError
 from byenc_ros.checkpoint import CheckpointError
 from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, topics_from_args
-from byenc_ros.evaluation import draw_success_chart, load_gt, success, success_table
+from byenc_ros.evaluation import (
+    draw_changes_map,
+    draw_success_chart,
+    load_gt,
+    open_world_scores,
+    open_world_table,
+    success,
+    success_table,
+)
 from byenc_ros.methods import DEFAULT_METHOD, METHODS
-from byenc_ros.offline import assign, associate_trial, trial_payload
+from byenc_ros.novelty import calibrate_novelty
+from byenc_ros.offline import assign, associate_trial, trial_changes, trial_payload
+from byenc_ros.open_world import DEFAULT_MOVED_THRESHOLD_M
 from byenc_ros.scene_model import SceneModel
 from byenc_ros.scores import ScoreProviderError
 from byenc_ros.wire import validate
@@ -39,20 +49,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clip-weights", type=Path, help="open_clip weights on disk for the clip methods")
     parser.add_argument("--chart", type=Path, help="success bar chart PNG (default next to --output or ./)")
     parser.add_argument("--report", type=Path, help="write success rates as JSON")
+    parser.add_argument("--map-png", type=Path,
+                        help="top-down picture of both trials: moved objects with arrows, added and removed marked")
     parser.add_argument("--device", default="auto", help="torch device (auto, cpu, cuda)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--closed-world", action="store_true",
+                        help="the paper's closed world: every new instance may take a reference id (no novelty "
+                             "rejection); moved / removed are still reported")
+    parser.add_argument("--moved-threshold", type=float, default=DEFAULT_MOVED_THRESHOLD_M, metavar="M",
+                        help=f"a matched object moved when its motion carries its centroid farther than M metres "
+                             f"(default {DEFAULT_MOVED_THRESHOLD_M})")
     add_trial_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
     try:
         gt = load_gt(args.gt) if args.gt else None
-        reports, payload = [], None
+        reports, open_world, payload = [], [], None
         reported_model_free: set[str] = set()  # appearance/clip alone do not depend on the model
         for n, model_dir in enumerate(args.model):
             model = SceneModel.load(model_dir, args.device)
             reader = TrialReader(args.bag, topics_from_args(args), args.slop)
             frames = tqdm(reader, desc=f"associate {args.bag.name}", unit="frame", disable=args.no_progress)
             trial = associate_trial(model, frames, args.k, map_config_from_args(args))
+            novelty = None if args.closed_world else calibrate_novelty(model.bank, args.k)
+            if novelty is None and not args.closed_world:
+                print(f"{model_dir}: the memory bank is too small to calibrate novelty: closed world", file=sys.stderr)
             arch = model.embedding.encoder.__class__.__name__
             label = arch if len(args.model) == 1 else f"{arch}[{model_dir.name}]"
             wanted = ([args.method] if n == 0 else []) + (args.methods if gt else [])
@@ -60,12 +81,19 @@ def main(argv: list[str] | None = None) -> int:
                 model_free = not method.startswith("bye")
                 if model_free and method in reported_model_free:
                     continue
-                assignment = assign(method, trial, model.reference_clouds, args.weight, args.clip_weights)
+                assignment = assign(method, trial, model.reference_clouds, args.weight, args.clip_weights, novelty)
+                changes = trial_changes(trial, assignment, model.reference_clouds, args.moved_threshold)
                 if n == 0 and method == args.method:
-                    payload = trial_payload(trial, method, assignment)
+                    payload = trial_payload(trial, method, assignment, changes)
+                    if args.map_png:
+                        args.map_png.parent.mkdir(parents=True, exist_ok=True)
+                        draw_changes_map(model.reference_clouds, trial.instance_map.instance_clouds(), changes,
+                                         args.map_png, f"{args.bag.name}: {method}")
+                        print(f"wrote {args.map_png}")
                 if gt and method in args.methods:
                     name = method if model_free else f"{label} {method}"
                     reports.append(success(gt, assignment, name))
+                    open_world.append(open_world_scores(gt, assignment, changes, name))
                     if model_free:
                         reported_model_free.add(method)
             print(f"{label}: {len(trial.state.new_ids)} new instances from {trial.frames} frames "
@@ -80,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.output} ({args.method})")
     if gt:
         print(success_table(reports))
+        print(open_world_table(open_world))
         chart = args.chart or (args.output.parent if args.output else Path(".")) / "success.png"
         draw_success_chart(reports, chart, f"scene {gt.get('scene_seed')}: association success")
         print(f"wrote {chart}")

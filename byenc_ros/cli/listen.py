@@ -31,13 +31,20 @@ def update_line(payload: dict[str, Any]) -> str:
 
 
 def assignment_table(payload: dict[str, Any]) -> str:
-    lines = [f"{'new id':>8} {'reference id':>13} {'score':>7} {'majority':>9} {'observations':>13}"]
+    """The final assignment: per new object its reference id, status and displacement (open world), score."""
+    lines = [f"{'new id':>8} {'reference id':>13} {'status':>10} {'moved by':>9} {'score':>7} {'majority':>9} "
+             f"{'observations':>13}"]
     for item in payload["objects"]:
         reference = "-" if item["reference_id"] is None else str(item["reference_id"])
         majority = "-" if item["majority_id"] is None else str(item["majority_id"])
-        lines.append(f"{item['new_id']:>8} {reference:>13} {item['score']:>7.3f} {majority:>9} "
-                     f"{item['observations']:>13}")
-    lines.append(f"unmatched reference ids: {payload['unmatched_reference_ids'] or 'none'}")
+        moved_by = f"{item['displacement_m']:.2f} m" if item.get("moved") else "-"
+        lines.append(f"{item['new_id']:>8} {reference:>13} {item.get('status', '-'):>10} {moved_by:>9} "
+                     f"{item['score']:>7.3f} {majority:>9} {item['observations']:>13}")
+    if "removed_reference_ids" in payload:
+        lines.append(f"removed reference ids: {payload['removed_reference_ids'] or 'none'}; not seen this time: "
+                     f"{payload['unseen_reference_ids'] or 'none'}")
+    else:
+        lines.append(f"unmatched reference ids: {payload['unmatched_reference_ids'] or 'none'}")
     if "frames" in payload:
         lines.append(f"frames voted on: {payload['frames']}")
     return "\n".join(lines)

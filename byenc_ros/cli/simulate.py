@@ -26,7 +26,8 @@ def summary(report: SimulationReport, out_dir: Path) -> str:
     lines = [f"{trial.name:>9}: {trial.frames} frames, {trial.seconds:.1f} s, {trial.bag_bytes / 1e6:.1f} MB "
              f"-> {trial.path}" for trial in report.trials]
     lines.append(f"objects seen in both trials: {len(gt['objects'])} (moved {report.moved_count}), "
-                 f"added {len(gt['added'])}, removed {len(gt['removed'])}; tags: "
+                 f"added {len(gt['added'])}, removed {len(gt['removed'])}, seen in one trial only "
+                 f"{len(gt['hidden_in_reference']) + len(gt['hidden_in_new'])}; tags: "
                  + (", ".join(f"{tag} {n}" for tag, n in sorted(tags.items())) or "none"))
     lines.append(f"wrote {out_dir / 'gt.json'}")
     return "\n".join(lines)
@@ -34,7 +35,14 @@ def summary(report: SimulationReport, out_dir: Path) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        from byenc_ros.sim.simulator import DEFAULT_DEPTH_NOISE_M, TRIALS, Realism, simulate
+        from byenc_ros.sim.simulator import (
+            DEFAULT_ADDED,
+            DEFAULT_DEPTH_NOISE_M,
+            DEFAULT_REMOVED,
+            TRIALS,
+            Realism,
+            simulate,
+        )
     except ModuleNotFoundError as error:  # pybullet and pillow are the optional "sim" extra
         print(f"simulate: the simulator needs pybullet and pillow (pip install pybullet pillow): {error}",
               file=sys.stderr)
@@ -49,8 +57,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="movable objects (default: 15-30, drawn from the seed)")
     parser.add_argument("--move-fraction", type=float, default=0.5,
                         help="fraction of the objects kept in the new trial that move (default 0.5)")
-    parser.add_argument("--add", type=int, default=0, help="objects added in the new trial (default 0)")
-    parser.add_argument("--remove", type=int, default=0, help="reference objects absent from the new trial")
+    parser.add_argument("--add", type=int, default=DEFAULT_ADDED,
+                        help=f"objects added in the new trial (default {DEFAULT_ADDED})")
+    parser.add_argument("--remove", type=int, default=DEFAULT_REMOVED,
+                        help=f"reference objects absent from the new trial (default {DEFAULT_REMOVED})")
     parser.add_argument("--depth-noise", type=float, default=DEFAULT_DEPTH_NOISE_M, metavar="SIGMA",
                         help=f"depth noise sigma at 1 m, grows as z^2 [m] (default {DEFAULT_DEPTH_NOISE_M})")
     parser.add_argument("--easy", action="store_true", help="turn every realism option off")

@@ -43,18 +43,23 @@ from byenc_ros.nodes.common import (
     reliable_qos,
     spin_nodes,
 )
+from byenc_ros.novelty import NoveltyThreshold, calibrate_novelty
+from byenc_ros.open_world import DEFAULT_MOVED_THRESHOLD_M, describe_changes, novel_ids
 from byenc_ros.ros_messages import association_markers
 from byenc_ros.scene_model import ReferenceScene
 from byenc_ros.scores import ScoreProviderError
+from byenc_ros.visibility import PlaceEvidence
 from byenc_ros.wire import (
     ASSOCIATIONS_TOPIC,
     FINALIZE_SERVICE,
     INSTANCES_TOPIC,
     MARKERS_TOPIC,
+    PLACE_CHECKS_TOPIC,
     VOTES_TOPIC,
     PayloadError,
     associations_payload,
     clouds_from_instances,
+    parse_place_checks,
     parse_votes,
     unpack_cloud,
 )
@@ -80,6 +85,13 @@ PARAMETERS: ParameterTable = {
                                            "instance map changed", (0.1, 1000.0)),
     "idle_timeout_s": ParameterSpec(5.0, "publish the final assignment after this long without votes [s]",
                                     (0.1, 86400.0)),
+    "novelty": ParameterSpec(True, "open world: new instances that are none of the reference objects (novelty score "
+                                   "above the threshold calibrated on the reference bank) take no reference id"),
+    "moved_threshold_m": ParameterSpec(DEFAULT_MOVED_THRESHOLD_M, "a matched object whose registered motion carries "
+                                                                  "its centroid farther than this is moved [m]",
+                                       (0.0, 100.0)),
+    "place_checks_topic": ParameterSpec(PLACE_CHECKS_TOPIC, "input: the mapper's checks of the reference objects' "
+                                                            "old places (removed vs unseen)"),
     "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the markers"),
     "qos_depth": ParameterSpec(50, "history depth of the reliable votes subscription", QOS_DEPTH_RANGE),
     **WARNING_PERIOD_PARAMETER,
@@ -105,12 +117,16 @@ class AssociationNode(Node):
             raise StartupError(f"association: cannot load model_dir {p.model_dir}: {error}") from error
         self.reference_clouds = reference.clouds
         self.reference_centroids = reference.bank.centroids
+        self.bank = reference.bank
+        self.novelty: NoveltyThreshold | None = None  # calibrated with the k of the first votes
+        self._novelty_calibrated = False
+        self.evidence = PlaceEvidence()
         self.state = AssociationState(reference.bank.reference_ids)
         self._known_references = set(self.state.reference_ids)
         self.problems = ProblemLog(self, p.warning_period_s)
         self.frames = 0
         self.other: ScoreMatrix | None = None
-        self.new_centroids: dict[int, np.ndarray] = {}
+        self.new_clouds: dict[int, np.ndarray] = {}
         self._stamp = (0, 0)
         self._last_votes_s: float | None = None
         self._changed = False
@@ -124,6 +140,7 @@ class AssociationNode(Node):
         self._lock = threading.Lock()
         self.create_subscription(PointCloud2, p.instance_map_topic, self._on_instances, latched_qos(),
                                  callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(String, p.place_checks_topic, self._on_place_checks, latched_qos())
         self.create_service(Trigger, p.finalize_service, self._on_finalize)
         self.create_timer(1.0 / p.publish_rate_hz, self._on_timer)
         self.get_logger().info(f"{self.resolve_topic_name(p.votes_topic)} -> "
@@ -141,8 +158,12 @@ class AssociationNode(Node):
             self.problems.warn(f"votes {votes.stamp_sec}.{votes.stamp_nanosec:09d} name reference ids {unknown} "
                                "that the model does not have (encoder and association use other models?), skipped")
             return
+        if self.params.novelty and not self._novelty_calibrated:
+            self.novelty, self._novelty_calibrated = calibrate_novelty(self.bank, votes.k), True
+            if self.novelty is None:
+                self.get_logger().warning("the memory bank is too small to calibrate novelty: closed world")
         for observation in votes.observations:
-            self.state.add_votes(observation.new_id, observation.reference_ids)
+            self.state.add_votes(observation.new_id, observation.reference_ids, observation.distances)
         self.frames += 1
         self._stamp = (votes.stamp_sec, votes.stamp_nanosec)
         self._last_votes_s = time.monotonic()
@@ -157,10 +178,18 @@ class AssociationNode(Node):
         except ConversionError as error:
             self.problems.warn(f"instance map rejected: {error}")
             return
-        centroids = {i: cloud[:, :3].mean(axis=0) for i, cloud in clouds.items()}
         other = None if self.provider is None else provider_scores(self.provider, clouds, self.reference_clouds)
         with self._lock:
-            self.new_centroids, self.other, self._changed = centroids, other, True
+            self.new_clouds, self.other, self._changed = clouds, other, True
+
+    def _on_place_checks(self, message: String) -> None:
+        try:
+            evidence = parse_place_checks(message.data)
+        except PayloadError as error:
+            self.problems.warn(f"place checks rejected: {error}")
+            return
+        with self._lock:
+            self.evidence = evidence
 
     def _on_timer(self) -> None:
         idle = self._last_votes_s is not None and time.monotonic() - self._last_votes_s >= self.params.idle_timeout_s
@@ -179,12 +208,17 @@ class AssociationNode(Node):
         return response
 
     def publish(self, final: bool) -> dict:
-        """Publish the current assignment (and markers); returns the payload."""
+        """Publish the current assignment (and markers); returns the payload. The final one also says what
+        moved (registering each matched pair) and which unmatched reference objects were removed."""
         with self._lock:
-            assignment = method_assignment(self.method, self.state, self.other, self.params.weight)
+            assignment = method_assignment(self.method, self.state, self.other, self.params.weight,
+                                           novel_ids(self.state, self.novelty))
+            changes = (describe_changes(self.state, assignment, self.new_clouds, self.reference_clouds, self.evidence,
+                                        self.params.moved_threshold_m) if final else None)
             payload = associations_payload(self.state, *self._stamp, final=final, method=self.method.name,
-                                           assignment=assignment, frames=self.frames)
-            markers = association_markers(payload, self.new_centroids, self.reference_centroids,
+                                           assignment=assignment, frames=self.frames, changes=changes)
+            centroids = {i: cloud[:, :3].mean(axis=0) for i, cloud in self.new_clouds.items()}
+            markers = association_markers(payload, centroids, self.reference_centroids, self.reference_clouds,
                                           self.params.world_frame)
             self._changed = False
         self.associations_publisher.publish(String(data=json.dumps(payload)))

@@ -3,25 +3,29 @@ observations on byenc/observations and, at a low rate, the fused instance map on
 
 from __future__ import annotations
 
+import json
 import sys
 from functools import partial
+from pathlib import Path
 from typing import Any
 
 import rclpy
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from std_msgs.msg import String
 
 from byenc_ros.bag_io import CAMERA_FRAME, WORLD_FRAME, TrialTopics
 from byenc_ros.conversions import ConversionError, frame_from_messages, stamp_to_ns
 from byenc_ros.live import frame_problems
-from byenc_ros.mapping import InstanceMap, MapConfig
+from byenc_ros.mapping import INSTANCES_NAME, MAP_DIR, InstanceMap, MapConfig, load_instance_clouds
 from byenc_ros.nodes.common import (
     QOS_DEPTH_RANGE,
     WARNING_PERIOD_PARAMETER,
     ParameterSpec,
     ParameterTable,
     ProblemLog,
+    StartupError,
     declare_parameters,
     latched_qos,
     reliable_qos,
@@ -30,7 +34,15 @@ from byenc_ros.nodes.common import (
 )
 from byenc_ros.ros_messages import cloud_message
 from byenc_ros.sync import FRAME_KEYS, FrameSynchronizer
-from byenc_ros.wire import INSTANCES_TOPIC, OBSERVATIONS_TOPIC, instances_cloud, observation_cloud
+from byenc_ros.visibility import PlaceChecker, place_config
+from byenc_ros.wire import (
+    INSTANCES_TOPIC,
+    OBSERVATIONS_TOPIC,
+    PLACE_CHECKS_TOPIC,
+    instances_cloud,
+    observation_cloud,
+    place_checks_payload,
+)
 
 MESSAGE_TYPES = {"color": Image, "depth": Image, "instances": Image, "camera_info": CameraInfo,
                  "pose": PoseStamped}
@@ -56,6 +68,10 @@ PARAMETERS: ParameterTable = {
     "instance_map_period_s": ParameterSpec(1.0, "seconds between instance map updates (only when the map "
                                                 "changed)", (0.01, 3600.0)),
     "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the instance map (the frame of the camera poses)"),
+    "model_dir": ParameterSpec("", "trained scene model directory: with it, every frame also checks the reference "
+                                   "objects' old places (free / occupied, for removed vs unseen); empty: no checks"),
+    "place_checks_topic": ParameterSpec(PLACE_CHECKS_TOPIC, "output: place checks so far (JSON), latched, with "
+                                                            "the instance map"),
     "camera_frame": ParameterSpec(CAMERA_FRAME, "frame id of the observations when the colour image has none"),
     **WARNING_PERIOD_PARAMETER,
 }
@@ -77,6 +93,15 @@ class MapperNode(Node):
         self.frames_mapped = 0
         self._last_stamp_ns: int | None = None
         self._map_changed = False
+        self.places: PlaceChecker | None = None
+        self._place_frames_published = 0
+        if p.model_dir:
+            try:
+                clouds, _ = load_instance_clouds(Path(p.model_dir) / MAP_DIR / INSTANCES_NAME)
+            except (OSError, ValueError) as error:
+                raise StartupError(f"mapper: cannot load model_dir {p.model_dir}: {error}") from error
+            self.places = PlaceChecker(clouds, place_config(self.instance_map.config))
+        self.place_checks_publisher = self.create_publisher(String, p.place_checks_topic, latched_qos())
         for key, topic in self.topics.items():
             self.create_subscription(MESSAGE_TYPES[key], topic, partial(self._on_message, key),
                                      sensor_qos(p.input_qos_depth))
@@ -105,6 +130,8 @@ class MapperNode(Node):
             return
         for problem in frame_problems(frame):
             self.problems.warn(f"frame {stamp_ns}: {problem}")
+        if self.places is not None:
+            self.places.update(frame)
         observations = self.instance_map.integrate(frame)
         self.frames_mapped += 1
         self._last_stamp_ns = stamp_ns
@@ -123,6 +150,10 @@ class MapperNode(Node):
         super().destroy_node()
 
     def _publish_instance_map(self) -> None:
+        if self.places is not None and self.places.frames != self._place_frames_published:
+            self._place_frames_published = self.places.frames
+            payload = place_checks_payload(self.places.evidence, self.places.frames, self._last_stamp_ns or 0)
+            self.place_checks_publisher.publish(String(data=json.dumps(payload)))
         if not self._map_changed:
             return
         self._map_changed = False

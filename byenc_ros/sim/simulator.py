@@ -30,9 +30,18 @@ from tqdm import tqdm
 from byenc_ros.bag_io import write_trial
 from byenc_ros.evaluation import GT_FORMAT
 from byenc_ros.frames import Frame
-from byenc_ros.sim.scene import DATA_DIR, Scene, SceneObject, generate_scene, quaternion_from_rpy, world_centre
+from byenc_ros.sim.scene import (
+    DATA_DIR,
+    Pose,
+    Scene,
+    SceneObject,
+    generate_scene,
+    quaternion_from_rpy,
+    world_centre,
+)
 
 TRIALS = ("reference", "new")
+DEFAULT_ADDED = DEFAULT_REMOVED = 2  # the default scene is an open world: objects come and go between the trials
 DEFAULT_DEPTH_NOISE_M = 0.0015  # depth noise sigma at 1 m; sigma(z) = DEPTH_NOISE * z^2 (Kinect-like)
 VERTICAL_FOV_DEG = 50.0
 NEAR_M, FAR_M = 0.05, 12.0
@@ -68,8 +77,8 @@ class SimConfig:
     width: int = 640
     height: int = 480
     move_fraction: float = 0.5
-    add: int = 0
-    remove: int = 0
+    add: int = DEFAULT_ADDED
+    remove: int = DEFAULT_REMOVED
     depth_noise: float = DEFAULT_DEPTH_NOISE_M
     num_objects: int | None = None  # None: 15-30 drawn from the seed
     realism: Realism = field(default_factory=Realism)
@@ -392,9 +401,12 @@ class SceneSimulator:
     def ground_truth(self) -> dict:
         """gt.json content. `objects`: objects seen (>= MIN_SEEN_PIXELS mask pixels in some frame) in both
         trials, positions = centre of the object's world-axis-aligned visual bounding box (attached part
-        included) in each trial; `added` / `removed`: ids seen in one trial only whose object has no
-        seen counterpart in the other (added or removed objects, and the rare object that one
-        trajectory never shows). Every id with a mask of >= MIN_SEEN_PIXELS is in exactly one place."""
+        included) in each trial, and `motion`: the rigid motion of its body frame from the reference to the
+        new trial (world-frame `translation`, `yaw_deg` about world z). Ids seen in one trial only: `added`
+        (new ids of objects added in the new trial), `removed` (reference ids of objects taken away),
+        `hidden_in_reference` / `hidden_in_new` (objects in both trials that one trajectory never shows:
+        new ids seen only in the new trial / reference ids seen only in the reference trial). Every id with
+        a mask of >= MIN_SEEN_PIXELS is in exactly one place."""
         missing = [t for t in TRIALS if t not in self.stats or self.stats[t].frames != self.config.frames]
         if missing:
             raise RuntimeError(f"render the trials {missing} fully before asking for ground truth")
@@ -411,16 +423,21 @@ class SceneSimulator:
                 "moved": index in self.scene.moved,
                 "reference_position": [round(float(v), 5) for v in positions["reference"]],
                 "new_position": [round(float(v), 5) for v in positions["new"]],
+                "motion": body_motion(self.scene.poses["reference"][index], self.scene.poses["new"][index]),
                 "name": obj.name,
                 "tags": sorted({*obj.tags, *(("occluded",) if index in occluded else ())}),
             })
         both = seen["reference"] & seen["new"]
+        only_new, only_reference = seen["new"] - both, seen["reference"] - both
+        new_ids, reference_ids = self.instance_ids["new"], self.instance_ids["reference"]
         return {
             "format": GT_FORMAT,
             "scene_seed": self.config.seed,
             "objects": objects,
-            "added": sorted(self.instance_ids["new"][i] for i in seen["new"] - both),
-            "removed": sorted(self.instance_ids["reference"][i] for i in seen["reference"] - both),
+            "added": sorted(new_ids[i] for i in only_new & self.scene.added),
+            "removed": sorted(reference_ids[i] for i in only_reference & self.scene.removed),
+            "hidden_in_reference": sorted(new_ids[i] for i in only_new - self.scene.added),
+            "hidden_in_new": sorted(reference_ids[i] for i in only_reference - self.scene.removed),
         }
 
 
@@ -443,6 +460,16 @@ class SimulationReport:
         return sum(1 for obj in self.ground_truth["objects"] if obj["moved"])
 
 
+def body_motion(reference: Pose, new: Pose) -> dict:
+    """World-frame rigid motion of an upright body from its reference pose to its new one: T_new T_reference^-1."""
+    yaw = new.yaw - reference.yaw
+    c, s = math.cos(yaw), math.sin(yaw)
+    rotated = np.array([c * reference.x - s * reference.y, s * reference.x + c * reference.y, reference.z])
+    translation = np.array([new.x, new.y, new.z]) - rotated
+    return {"translation": [round(float(v), 5) for v in translation],
+            "yaw_deg": round(math.degrees(math.atan2(s, c)), 4)}
+
+
 def directory_bytes(path: Path) -> int:
     if path.is_dir():
         return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
@@ -450,7 +477,7 @@ def directory_bytes(path: Path) -> int:
 
 
 def simulate(out_dir: Path, seed: int, *, frames: int = 300, width: int = 640, height: int = 480,
-             move_fraction: float = 0.5, add: int = 0, remove: int = 0,
+             move_fraction: float = 0.5, add: int = DEFAULT_ADDED, remove: int = DEFAULT_REMOVED,
              depth_noise: float = DEFAULT_DEPTH_NOISE_M, realism: Realism | None = None,
              num_objects: int | None = None, progress: bool = False) -> SimulationReport:
     """Write out_dir/reference/ and out_dir/new/ trial bags and out_dir/gt.json (see SceneSimulator.ground_truth);

@@ -1,0 +1,106 @@
+"""The open world beyond the paper's closed one: per new object, is it a reference object at all, did it move
+(from where to where, with which rigid motion); per unmatched reference object, was it removed or just not seen.
+
+One function, `describe_changes`, makes the report for `evaluate` and the association node alike:
+- new instances whose novelty score is above the calibrated threshold (byenc_ros.novelty) take no reference
+  id: status "added" (the assignment leaves them out, see methods.method_assignment);
+- a matched pair is registered (byenc_ros.registration): status "moved" when the motion carries the reference
+  centroid farther than `moved_threshold_m`, else "unchanged";
+- an unmatched reference object is removed when the new trial looked at its old place and found it free
+  (byenc_ros.visibility), else unseen.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from byenc_ros.association import Assignment, AssociationState
+from byenc_ros.methods import MIN_CLOUD_POINTS
+from byenc_ros.novelty import NoveltyThreshold, novelty_score
+from byenc_ros.registration import RigidMotion, register
+from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
+
+DEFAULT_MOVED_THRESHOLD_M = 0.10
+
+
+@dataclass(frozen=True)
+class ObjectChange:
+    """What happened to one new instance (positions: world-frame centroids of the fused instance clouds)."""
+
+    new_id: int
+    reference_id: int | None
+    status: str  # "unchanged" | "moved" | "added" | "unknown" (no fused cloud of it yet)
+    position: np.ndarray | None
+    reference_position: np.ndarray | None
+    motion: RigidMotion | None
+    novelty: float | None
+
+    @property
+    def moved(self) -> bool:
+        return self.status == "moved"
+
+    @property
+    def displacement_m(self) -> float | None:
+        if self.position is None or self.reference_position is None:
+            return None
+        return float(np.linalg.norm(self.position - self.reference_position))
+
+    def to_payload(self) -> dict:
+        """The open-world fields of the object's entry in the associations payload."""
+        def point(p: np.ndarray | None) -> list[float] | None:
+            return None if p is None else [float(v) for v in p]
+
+        return {"status": self.status, "moved": self.moved, "displacement_m": self.displacement_m,
+                "reference_position": point(self.reference_position), "position": point(self.position),
+                "transform": None if self.motion is None else self.motion.to_payload(), "novelty": self.novelty}
+
+
+@dataclass(frozen=True)
+class ChangeReport:
+    objects: dict[int, ObjectChange]
+    removed_reference_ids: tuple[int, ...]
+    unseen_reference_ids: tuple[int, ...]
+
+
+def novel_ids(state: AssociationState, novelty: NoveltyThreshold | None) -> frozenset[int]:
+    """New instances whose novelty score says they are none of the reference objects (none without a threshold)."""
+    if novelty is None:
+        return frozenset()
+    return frozenset(n for n in state.new_ids if novelty.is_new(novelty_score(state.observation_distances(n))))
+
+
+def describe_changes(
+    state: AssociationState,
+    assignment: Assignment,
+    new_clouds: Mapping[int, np.ndarray],
+    reference_clouds: Mapping[int, np.ndarray],
+    evidence: PlaceEvidence,
+    moved_threshold_m: float = DEFAULT_MOVED_THRESHOLD_M,
+    place_config: PlaceCheckConfig = PlaceCheckConfig(),
+) -> ChangeReport:
+    """The open-world report of an assignment (see the module docstring)."""
+    objects = {}
+    for new_id in assignment.new_ids:
+        reference_id = assignment.reference_of(new_id)
+        new_cloud, reference_cloud = new_clouds.get(new_id), reference_clouds.get(reference_id)
+        position = None if new_cloud is None else new_cloud[:, :3].mean(axis=0).astype(np.float64)
+        reference_position = None if reference_cloud is None else reference_cloud[:, :3].mean(axis=0).astype(np.float64)
+        motion = None
+        if reference_id is None:
+            status = "added"
+        else:
+            usable = (new_cloud is not None and reference_cloud is not None
+                      and min(len(new_cloud), len(reference_cloud)) >= MIN_CLOUD_POINTS)
+            motion = register(reference_cloud, new_cloud) if usable else None
+            distance = (motion.moved_distance(reference_position) if motion is not None
+                        else None if position is None or reference_position is None
+                        else float(np.linalg.norm(position - reference_position)))
+            status = "unknown" if distance is None else "moved" if distance > moved_threshold_m else "unchanged"
+        objects[new_id] = ObjectChange(new_id, reference_id, status, position, reference_position, motion,
+                                       novelty_score(state.observation_distances(new_id)))
+    unmatched = assignment.unmatched_reference_ids
+    removed = tuple(r for r in unmatched if evidence.removed(r, place_config))
+    return ChangeReport(objects, removed, tuple(r for r in unmatched if r not in removed))

@@ -1,0 +1,126 @@
+"""Rigid motion of one object between the trials: its reference instance cloud registered onto its new one.
+
+Objects are moved upright (world z up) with any yaw, and each trial sees them from its own trajectory, so
+both clouds are partial. Coarse: align the centroids and try `yaw_steps` yaws about world z; fine: open3d
+point-to-point ICP from each of the best few yaws. Fitness is measured from the new cloud (the share of its
+points with a reference point within `max_distance_m`), so a partial new view of a complete reference is
+not penalised. Each fit scores its fitness minus `colour_weight` times the mean colour difference of matched
+points (colours divided by each cloud's mean, so exposure changes cancel): a box whose shape fits four yaws
+but whose faces differ in colour fits one. A truly symmetric object still fits several yaws equally well: of
+the fits within `tie_score` of the best, the smallest rotation is kept (an unmoved cylinder reports no
+rotation, not an arbitrary one).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from byenc_ros.conversions import rotation_to_quaternion
+
+
+@dataclass(frozen=True)
+class RigidMotion:
+    """transform: (4, 4) world-frame motion taking the reference cloud onto the new one; fitness in [0, 1],
+    rmse of the inlier distances [m]."""
+
+    transform: np.ndarray
+    fitness: float
+    rmse: float
+
+    @property
+    def translation(self) -> np.ndarray:
+        return self.transform[:3, 3]
+
+    @property
+    def rotation_deg(self) -> float:
+        """Angle of the rotation part [deg]."""
+        cosine = (np.trace(self.transform[:3, :3]) - 1.0) / 2.0
+        return math.degrees(math.acos(float(np.clip(cosine, -1.0, 1.0))))
+
+    def moved_distance(self, point: np.ndarray) -> float:
+        """How far the motion carries a point (e.g. the reference centroid) [m]."""
+        return float(np.linalg.norm(self.transform[:3, :3] @ point + self.transform[:3, 3] - point))
+
+    def to_payload(self) -> dict:
+        """{"translation": [x, y, z], "rotation_xyzw": [x, y, z, w], "fitness", "rmse"} for the payload."""
+        return {"translation": [float(v) for v in self.translation],
+                "rotation_xyzw": list(rotation_to_quaternion(self.transform[:3, :3])),
+                "fitness": float(self.fitness), "rmse": float(self.rmse)}
+
+
+def _point_cloud(points: np.ndarray, voxel_size_m: float) -> o3d.geometry.PointCloud:
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points[:, :3], np.float64)))
+    return cloud.voxel_down_sample(voxel_size_m) if voxel_size_m > 0 else cloud
+
+
+def _yaw_about(centre: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = centre - T[:3, :3] @ centre
+    return T
+
+
+def _colours(cloud: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Colours of `points` (a subsample of cloud's XYZ) divided by the cloud's mean colour (exposure-free)."""
+    rgb = np.asarray(cloud[:, 3:6], np.float64)
+    tree = o3d.geometry.KDTreeFlann(_point_cloud(cloud, 0.0))
+    rows = [tree.search_knn_vector_3d(p, 1)[1][0] for p in points]
+    return rgb[rows] / np.maximum(rgb.mean(axis=0), 1e-3)
+
+
+def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = 0.02,
+             yaw_steps: int = 36, refine: int = 6, tie_score: float = 0.02, colour_weight: float = 0.5,
+             iterations: int = 50) -> RigidMotion:
+    """Motion of an object from its reference cloud to its new cloud ((N, 3) world XYZ or (N, 6) XYZ + RGB in
+    [0, 1]; with colours, a fit whose matched points also agree in colour wins among geometric near-ties)."""
+    if len(reference) < 3 or len(new) < 3:
+        raise ValueError(f"registration needs >= 3 points per cloud, got {len(reference)} and {len(new)}")
+    source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
+    for cloud in (source, target):
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
+    source_centre, target_centre = np.asarray(source.get_center()), np.asarray(target.get_center())
+    coloured = reference.shape[1] >= 6 and new.shape[1] >= 6
+    source_colours = _colours(new, np.asarray(source.points)) if coloured else None
+    target_colours = _colours(reference, np.asarray(target.points)) if coloured else None
+    target_tree = o3d.geometry.KDTreeFlann(target)
+
+    def coarse_score(T: np.ndarray) -> float:
+        """Fitness, less the inlier rmse as a share of max_distance_m: near a fit, many yaws keep every point
+        within max_distance_m, the right one keeps them closest."""
+        result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
+        return result.fitness - result.inlier_rmse / max_distance_m
+
+    def colour_error(T: np.ndarray) -> float:
+        """Mean colour difference of the new points and their nearest reference points after T (the mean, not
+        the median: a differently coloured face is a minority of the points)."""
+        if source_colours is None:
+            return 0.0
+        moved = np.asarray(source.points) @ T[:3, :3].T + T[:3, 3]
+        nearest = [target_tree.search_knn_vector_3d(p, 1)[1][0] for p in moved]
+        return float(np.abs(source_colours - target_colours[nearest]).sum(axis=1).mean())
+
+    # new -> reference candidates: yaw about the new centroid, then the centroids aligned
+    shift = np.eye(4)
+    shift[:3, 3] = target_centre - source_centre
+    coarse = [shift @ _yaw_about(source_centre, 2.0 * math.pi * k / yaw_steps) for k in range(yaw_steps)]
+    ranked = sorted(coarse, key=coarse_score, reverse=True)[:refine]
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)
+    extent = float(np.linalg.norm(np.ptp(np.asarray(source.points), axis=0)))
+    fits = []
+    for start in ranked:
+        result = o3d.pipelines.registration.registration_icp(
+            source, target, max_distance_m, start, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+            criteria)
+        T = result.transformation
+        if np.linalg.norm(T[:3, :3] @ source_centre + T[:3, 3] - target_centre) > max(extent, max_distance_m):
+            T = start  # ICP ran off (too few points to constrain it): keep the coarse fit
+            result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
+        score = float(result.fitness) - colour_weight * colour_error(T)
+        fits.append((score, RigidMotion(np.linalg.inv(T), float(result.fitness), float(result.inlier_rmse))))
+    best = max(score for score, _ in fits)
+    return min((fit for score, fit in fits if score >= best - tie_score), key=lambda fit: fit.rotation_deg)

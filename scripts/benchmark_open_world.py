@@ -1,0 +1,101 @@
+#!/usr/bin/env python3
+"""Open world over simulated scenes: scenes with objects added and removed (--open-seeds, `--add 3 --remove 3`)
+and scenes without (--closed-seeds, `--add 0 --remove 0`); simulate -> trainer (PointNet) -> the open-world
+evaluation, beside the same scene, model and votes run closed-world (no novelty rejection, as in the paper).
+
+Prints per scene and pooled: success on the objects present in both trials (open vs closed world, per method),
+added and removed precision / recall / F1, moved-vs-unchanged accuracy, median displacement error, median
+RTE / RRE and recall at (10 cm, 10 deg) over the moved objects.
+Example: .venv/bin/python scripts/benchmark_open_world.py --open-seeds 5101 5102 --closed-seeds 5201 5202
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from byenc_ros.bag_io import TrialReader  # noqa: E402
+from byenc_ros.evaluation import (  # noqa: E402
+    OpenWorldReport,
+    SuccessReport,
+    load_gt,
+    open_world_scores,
+    open_world_table,
+    success,
+    success_table,
+)
+from byenc_ros.novelty import calibrate_novelty  # noqa: E402
+from byenc_ros.offline import assign, associate_trial, trial_changes  # noqa: E402
+from byenc_ros.scene_model import SceneModel  # noqa: E402
+
+METHODS = ("bye-majority", "bye", "bye+appearance")
+
+
+def run(*command: str) -> None:
+    subprocess.run([sys.executable, "-m", *command], cwd=REPO, check=True)
+
+
+def evaluate_scene(scene: Path) -> tuple[list[SuccessReport], list[OpenWorldReport], float]:
+    """Success (open and closed world) and open-world reports of one scene's model; seconds of evaluation."""
+    started = time.perf_counter()
+    model = SceneModel.load(scene / "model", "cpu")
+    gt = load_gt(scene / "gt.json")
+    trial = associate_trial(model, TrialReader(scene / "new"))
+    novelty = calibrate_novelty(model.bank)
+    successes, open_world = [], []
+    for method in METHODS:
+        for world, threshold in (("open", novelty), ("closed", None)):
+            assignment = assign(method, trial, model.reference_clouds, novelty=threshold)
+            successes.append(success(gt, assignment, f"{method} {world}"))
+            if world == "open":
+                changes = trial_changes(trial, assignment, model.reference_clouds)
+                open_world.append(open_world_scores(gt, assignment, changes, method))
+    return successes, open_world, time.perf_counter() - started
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--open-seeds", type=int, nargs="+", default=[])
+    parser.add_argument("--closed-seeds", type=int, nargs="+", default=[])
+    parser.add_argument("--out", type=Path, default=REPO / "runs" / "open_world")
+    parser.add_argument("--frames", type=int, default=200)
+    parser.add_argument("--width", type=int, default=640)
+    parser.add_argument("--height", type=int, default=480)
+    args = parser.parse_args()
+    pooled_success: dict[str, dict[str, SuccessReport]] = {}
+    pooled_open: dict[str, dict[str, OpenWorldReport]] = {}
+    for kind, seeds, changes in (("open", args.open_seeds, "3"), ("closed", args.closed_seeds, "0")):
+        for seed in seeds:
+            scene = args.out / f"{kind}_{seed}"
+            if not (scene / "gt.json").exists():
+                run("byenc_ros.cli.simulate", "--out", str(scene), "--seed", str(seed), "--frames", str(args.frames),
+                    "--width", str(args.width), "--height", str(args.height), "--add", changes, "--remove", changes,
+                    "--no-progress")
+            if not (scene / "model" / "bank.npz").exists():
+                run("byenc_ros.cli.trainer", "--bag", str(scene / "reference"), "--out", str(scene / "model"),
+                    "--no-progress")
+            successes, open_world, seconds = evaluate_scene(scene)
+            print(f"\n== {kind} scene {seed} (evaluated in {seconds:.0f} s)")
+            print(success_table(successes).split("\n")[0])
+            print(success_table(successes).split("\n")[1])
+            print(open_world_table(open_world))
+            for report in successes:
+                pooled_success.setdefault(kind, {}).setdefault(report.method, SuccessReport(report.method)).add(report)
+            for report in open_world:
+                pooled_open.setdefault(kind, {}).setdefault(report.method, OpenWorldReport(report.method)).merge(report)
+    for kind, seeds in (("open", args.open_seeds), ("closed", args.closed_seeds)):
+        if kind in pooled_success:
+            print(f"\n== pooled over the {kind} scenes {seeds}")
+            print(success_table(list(pooled_success[kind].values())))
+            print(open_world_table(list(pooled_open[kind].values())))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

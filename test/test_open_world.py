@@ -1,0 +1,184 @@
+"""Open world, one decision at a time: registration of a known rigid motion (also of a symmetric object),
+removed vs unseen from a synthetic frustum, novelty calibrated on a bank, the "new object" option of the
+Hungarian, and the report and payload that combine them."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from byenc_ros.association import AssociationState
+from byenc_ros.bank import MemoryBank
+from byenc_ros.frames import Frame
+from byenc_ros.methods import method_assignment, parse_method
+from byenc_ros.novelty import calibrate_novelty, novelty_score
+from byenc_ros.open_world import describe_changes, novel_ids
+from byenc_ros.registration import register
+from byenc_ros.visibility import PlaceCheckConfig, PlaceChecker, PlaceEvidence
+from byenc_ros.wire import PayloadError, associations_payload, parse_place_checks, place_checks_payload, validate
+
+RNG = np.random.default_rng(4)
+
+
+def box_surface(centre: np.ndarray, half: np.ndarray, count: int, colour: tuple[float, float, float]) -> np.ndarray:
+    """(count, 6) points on the faces of an axis-aligned box, one colour."""
+    points = RNG.uniform(-1.0, 1.0, (count, 3)) * half
+    face = RNG.integers(0, 3, count)
+    points[np.arange(count), face] = np.sign(points[np.arange(count), face]) * half[face]
+    return np.hstack([points + centre, np.tile(colour, (count, 1))])
+
+
+def yaw_motion(yaw_deg: float, translation: tuple[float, float, float]) -> np.ndarray:
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = translation
+    return T
+
+
+def moved(cloud: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return np.hstack([cloud[:, :3] @ T[:3, :3].T + T[:3, 3], cloud[:, 3:]])
+
+
+# an L-shaped object (no symmetry about z) standing at (1, 2, 0.05)
+L_SHAPE = np.vstack([box_surface(np.array([1.0, 2.0, 0.05]), np.array([0.10, 0.03, 0.05]), 3000, (0.8, 0.2, 0.2)),
+                     box_surface(np.array([1.08, 2.06, 0.05]), np.array([0.02, 0.05, 0.05]), 1500, (0.8, 0.2, 0.2))])
+
+
+@pytest.mark.parametrize("yaw_deg, translation", [(70.0, (0.6, -0.4, 0.0)), (-150.0, (-1.2, 0.3, 0.2)),
+                                                  (0.0, (0.0, 0.0, 0.0))])
+def test_registration_recovers_a_known_rigid_motion_from_a_partial_view(yaw_deg: float, translation: tuple):
+    truth = yaw_motion(yaw_deg, translation)
+    new = moved(L_SHAPE, truth)
+    partial = new[new[:, 0] - new[:, 0].mean() > -0.03]  # roughly the half that one viewpoint sees
+    motion = register(L_SHAPE, partial)
+    centre = L_SHAPE[:, :3].mean(axis=0)
+    assert motion.fitness > 0.95 and motion.rmse < 0.01
+    np.testing.assert_allclose(motion.transform[:3, :3] @ centre + motion.translation,
+                               truth[:3, :3] @ centre + truth[:3, 3], atol=0.01)
+    error = math.degrees(math.acos(np.clip((np.trace(motion.transform[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
+    assert error < 3.0
+
+
+def test_a_symmetric_object_that_only_moved_reports_no_rotation_and_colour_breaks_the_symmetry():
+    cube = box_surface(np.array([0.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 4000, (0.5, 0.5, 0.5))
+    shifted = moved(cube, yaw_motion(90.0, (0.5, 0.0, 0.0)))  # a 90 degree turn of a cube looks like none
+    motion = register(cube, shifted[:, :3])
+    assert motion.rotation_deg < 3.0 and motion.moved_distance(cube[:, :3].mean(axis=0)) == pytest.approx(0.5, abs=0.01)
+    painted = cube.copy()
+    painted[painted[:, 0] > 0.049, 3:] = (0.9, 0.1, 0.1)  # one red face: now the turn is visible
+    turned = moved(painted, yaw_motion(90.0, (0.5, 0.0, 0.0)))
+    assert abs(register(painted, turned).rotation_deg - 90.0) < 3.0
+
+
+def wall_frame(depth_m: float, stamp_ns: int = 0) -> Frame:
+    """A camera at the origin looking along +x (world), seeing a flat wall at depth_m."""
+    height, width = 48, 64
+    K = np.array([[50.0, 0.0, width / 2], [0.0, 50.0, height / 2], [0.0, 0.0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # optical z = world x, y down
+    return Frame(stamp_ns, np.zeros((height, width, 3), np.uint8), np.full((height, width), depth_m, np.float32),
+                 np.zeros((height, width), np.int32), K, T)
+
+
+def test_an_old_place_seen_through_is_free_a_surface_there_occupied_and_out_of_view_nothing():
+    at_2m = box_surface(np.array([2.0, 0.0, 0.0]), np.array([0.05, 0.1, 0.1]), 500, (0.5, 0.5, 0.5))
+    behind = box_surface(np.array([-2.0, 0.0, 0.0]), np.array([0.05, 0.1, 0.1]), 500, (0.5, 0.5, 0.5))
+    checker = PlaceChecker({1: at_2m, 2: behind})
+    assert checker.frame_verdicts(wall_frame(4.0)) == {1: "free"}  # the wall behind the old place: seen through
+    assert checker.frame_verdicts(wall_frame(1.95)) == {1: "occupied"}  # a surface where the object was
+    assert checker.frame_verdicts(wall_frame(1.0)) == {}  # something in front: occluded, no evidence
+    for _ in range(3):
+        checker.update(wall_frame(4.0))
+    config = PlaceCheckConfig()
+    assert checker.evidence.removed(1, config) and not checker.evidence.removed(2, config)
+    assert PlaceEvidence.from_payload(checker.evidence.to_payload()) == checker.evidence
+
+
+def clustered_bank(seed: int = 0) -> tuple[MemoryBank, np.ndarray]:
+    """Six objects, 60 observations each: unit embeddings around one centre per object; one more centre."""
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(7, 32))
+    centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+    ids = np.repeat(np.arange(1, 7), 60)
+    embeddings = centres[ids - 1] + rng.normal(0, 0.08, (len(ids), 32))
+    bank = MemoryBank(embeddings / np.linalg.norm(embeddings, axis=1, keepdims=True), ids,
+                      {i: np.zeros(3) for i in range(1, 7)})
+    return bank, centres[6]
+
+
+def test_novelty_calibrated_on_the_bank_rejects_an_unseen_object_and_keeps_known_ones():
+    bank, stranger = clustered_bank()
+    novelty = calibrate_novelty(bank, k=10)
+    assert len(novelty.known) == 6 and max(novelty.known) < novelty.threshold
+    rng = np.random.default_rng(1)
+
+    def score(centre: np.ndarray) -> float:
+        queries = centre + rng.normal(0, 0.08, (20, 32))
+        queries /= np.linalg.norm(queries, axis=1, keepdims=True)
+        _, distances = bank.query(queries.astype(np.float32), 10)
+        return novelty_score(distances.mean(axis=1).tolist())
+
+    known_centre = np.asarray(bank.embeddings)[bank.instance_ids == 3].mean(axis=0)
+    assert not novelty.is_new(score(known_centre / np.linalg.norm(known_centre)))
+    assert novelty.is_new(score(stranger))
+    assert not novelty.is_new(None)
+    few = MemoryBank(np.asarray(bank.embeddings)[::10], bank.instance_ids[::10], bank.centroids)  # 6 per object
+    assert calibrate_novelty(few, k=10) is None  # too few observations to leave nearby ones out
+
+
+def test_a_novel_instance_takes_the_new_object_option_in_every_vote_method():
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1, 1, 1], [0.05, 0.05, 0.05])
+    state.add_votes(11, [1, 1, 2], [0.9, 0.9, 0.9])  # votes for 1, but far from every bank entry
+    novelty = calibrate_novelty(clustered_bank()[0], k=3)
+    novel = novel_ids(state, novelty)
+    assert novel == {11}
+    for method in ("bye", "bye-majority", "bye+appearance"):
+        assignment = method_assignment(parse_method(method), state, None, novel=novel)
+        assert assignment.matches == {10: 1} and 11 in assignment.unmatched_new_ids, method
+    assert method_assignment(parse_method("bye"), state, None).matches == {10: 1, 11: 2}  # closed world
+
+
+def test_change_report_and_payload_say_moved_unchanged_added_removed_and_unseen():
+    state = AssociationState([1, 2, 3, 4])
+    for new_id, reference_id in ((10, 1), (11, 2), (12, 3)):
+        state.add_votes(new_id, [reference_id] * 4, [0.1] * 4)
+    state.add_votes(13, [4, 4], [0.9, 0.9])
+    assignment = state.assign(min_score={13: float("inf")})  # 13 is new: 4 stays unmatched
+    assert assignment.unmatched_reference_ids == (4,)
+    shape = L_SHAPE
+    reference = {1: shape, 2: moved(shape, yaw_motion(0.0, (3.0, 0.0, 0.0))), 3: moved(shape, yaw_motion(0, (0, 3, 0))),
+                 4: moved(shape, yaw_motion(0.0, (-3.0, 0.0, 0.0)))}
+    truth = yaw_motion(60.0, (0.5, 0.2, 0.0))
+    new = {10: moved(reference[1], truth), 11: reference[2], 12: reference[3][::2], 13: shape + [0, 0, 1, 0, 0, 0]}
+    evidence = PlaceEvidence()
+    evidence.free[4] = 5
+    report = describe_changes(state, assignment, new, reference, evidence)
+    assert [report.objects[i].status for i in (10, 11, 12, 13)] == ["moved", "unchanged", "unchanged", "added"]
+    assert report.removed_reference_ids == (4,) and report.unseen_reference_ids == ()
+    assert describe_changes(state, assignment, new, reference, PlaceEvidence()).unseen_reference_ids == (4,)
+    payload = associations_payload(state, 5, 0, final=True, method="bye", assignment=assignment, changes=report)
+    validate(payload, "associations")
+    by_id = {o["new_id"]: o for o in payload["objects"]}
+    assert by_id[10]["moved"] and not by_id[11]["moved"] and by_id[13]["reference_id"] is None
+    np.testing.assert_allclose(by_id[10]["transform"]["translation"], truth[:3, 3], atol=0.02)
+    assert by_id[10]["displacement_m"] == pytest.approx(np.linalg.norm(new[10][:, :3].mean(0) - shape[:, :3].mean(0)))
+    assert payload["removed_reference_ids"] == [4] and payload["unseen_reference_ids"] == []
+    unmatched = {*payload["removed_reference_ids"], *payload["unseen_reference_ids"]}
+    assert set(payload["unmatched_reference_ids"]) == unmatched
+
+
+def test_place_checks_payload_round_trips_and_bad_ones_are_rejected():
+    evidence = PlaceEvidence()
+    evidence.free.update({3: 4, 9: 1})
+    evidence.occupied[9] = 2
+    payload = place_checks_payload(evidence, frames=12, stamp_ns=5_000_000_007)
+    validate(payload, "place_checks")
+    assert payload["stamp"] == {"sec": 5, "nanosec": 7} and payload["frames"] == 12
+    assert parse_place_checks(json.dumps(payload)) == evidence
+    with pytest.raises(PayloadError, match="place_checks"):
+        parse_place_checks(json.dumps({**payload, "free": {"0": 1}}))
