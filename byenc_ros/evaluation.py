@@ -151,6 +151,8 @@ class OpenWorldReport:
     displacement_errors_m: list[float] = field(default_factory=list)
     rte_m: list[float] = field(default_factory=list)
     rre_deg: list[float] = field(default_factory=list)
+    motion_of_unmoved_m: list[float] = field(default_factory=list)  # registered motion of the centroid [m]
+    motion_of_moved_m: list[float] = field(default_factory=list)
 
     def merge(self, other: OpenWorldReport) -> None:
         for mine, theirs in ((self.added, other.added), (self.removed, other.removed)):
@@ -160,6 +162,8 @@ class OpenWorldReport:
         self.displacement_errors_m += other.displacement_errors_m
         self.rte_m += other.rte_m
         self.rre_deg += other.rre_deg
+        self.motion_of_unmoved_m += other.motion_of_unmoved_m
+        self.motion_of_moved_m += other.motion_of_moved_m
 
     @property
     def relocalised(self) -> float:
@@ -191,6 +195,9 @@ def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, m
         if change.status in ("moved", "unchanged"):
             report.moved_total += 1
             report.moved_correct += int(change.moved == item["moved"])
+        if change.motion is not None and change.reference_position is not None:
+            distance = change.motion.moved_distance(change.reference_position)
+            (report.motion_of_moved_m if item["moved"] else report.motion_of_unmoved_m).append(distance)
         true_displacement = float(np.linalg.norm(np.subtract(item["new_position"], item["reference_position"])))
         if change.displacement_m is not None:
             report.displacement_errors_m.append(abs(change.displacement_m - true_displacement))
@@ -204,6 +211,14 @@ def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, m
     return report
 
 
+def motion_range(report: OpenWorldReport) -> str:
+    """Largest registered motion of an unmoved object / smallest of a moved one [cm]: where the moved threshold
+    can lie."""
+    unmoved = f"{100 * max(report.motion_of_unmoved_m):.1f}" if report.motion_of_unmoved_m else "-"
+    moved = f"{100 * min(report.motion_of_moved_m):.1f}" if report.motion_of_moved_m else "-"
+    return f"{unmoved}/{moved}"
+
+
 def open_world_table(reports: list[OpenWorldReport]) -> str:
     """Methods as rows: added and removed P / R / F1, moved accuracy, median errors, relocalisation recall."""
     def median(values: list[float], scale: float = 1.0) -> str:
@@ -211,14 +226,15 @@ def open_world_table(reports: list[OpenWorldReport]) -> str:
 
     width = max(16, *(len(r.method) + 2 for r in reports))
     lines = [f"{'':<{width}} {'added P/R/F1':>18} {'removed P/R/F1':>18} {'moved acc':>12} {'disp err cm':>12} "
-             f"{'RTE cm':>7} {'RRE deg':>8} {'@10cm,10deg':>12}"]
+             f"{'RTE cm':>7} {'RRE deg':>8} {'@10cm,10deg':>12} {'unmoved max/moved min cm':>25}"]
     for r in reports:
         def prf(d: Detection) -> str:
             return f"{d.precision:.2f}/{d.recall:.2f}/{d.f1:.2f}"
         moved = f"{r.moved_correct}/{r.moved_total}" if r.moved_total else "-"
         lines.append(f"{r.method:<{width}} {prf(r.added):>18} {prf(r.removed):>18} {moved:>12} "
                      f"{median(r.displacement_errors_m, 100):>12} {median(r.rte_m, 100):>7} {median(r.rre_deg):>8} "
-                     f"{(f'{r.relocalised:.2f} ({len(r.rte_m)})' if r.rte_m else '-'):>12}")
+                     f"{(f'{r.relocalised:.2f} ({len(r.rte_m)})' if r.rte_m else '-'):>12} "
+                     f"{motion_range(r):>25}")
     return "\n".join(lines)
 
 

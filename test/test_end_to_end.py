@@ -20,7 +20,11 @@ import pytest
 import yaml
 from ros_helpers import NodeProcess, Probe, environment, installed, ros_environment, stop_all
 
+from byenc_ros.association import Assignment
+from byenc_ros.bag_io import TrialReader
 from byenc_ros.cli import evaluate, trainer
+from byenc_ros.offline import associate_trial, trial_changes
+from byenc_ros.scene_model import SceneModel
 from byenc_ros.sim.simulator import simulate
 
 pytestmark = pytest.mark.slow
@@ -66,7 +70,7 @@ SETUPS = (
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("scene")
-    simulate(out, 5, frames=50, width=160, height=120, num_objects=10, add=1, remove=1)
+    simulate(out, 5, frames=50, width=160, height=120, num_objects=10, add=1, remove=2)
     return out
 
 
@@ -215,3 +219,25 @@ def test_topics_live_in_the_namespace_of_the_run(live: LiveRun, request: pytest.
                                                       "association_markers")} <= byenc
     assert all(t.startswith(f"{setup.namespace}/byenc/") for t in byenc), byenc
     assert setup.topic(setup.pose_topic) in live.topics and setup.topic("camera/color/image_raw") in live.topics
+
+
+def test_the_open_world_report_agrees_with_the_scene(offline: dict, scene: Path, model: Path):
+    """The simulated scene adds one object and removes two (one of them seen in the reference trial). Given the
+    true assignment, the report on the rendered trial finds the removed object and every move; the evaluator's
+    own report (tiny model: too small a bank for novelty, so closed world) never calls a present object removed,
+    and its correctly matched objects are moved exactly when they moved."""
+    gt = json.loads((scene / "gt.json").read_text())
+    scene_model = SceneModel.load(model, "cpu")
+    trial = associate_trial(scene_model, TrialReader(scene / "new"))
+    matches = {o["new_id"]: o["reference_id"] for o in gt["objects"]}
+    references = tuple(sorted(scene_model.bank.reference_ids))
+    truth = Assignment(trial.state.new_ids, references, np.zeros((0, 0)), matches,
+                       tuple(n for n in trial.state.new_ids if n not in matches),
+                       tuple(r for r in references if r not in matches.values()))
+    changes = trial_changes(trial, truth, scene_model.reference_clouds)
+    assert gt["removed"] and set(changes.removed_reference_ids) == set(gt["removed"])
+    assert all(changes.objects[o["new_id"]].moved == o["moved"] for o in gt["objects"])
+    assert not set(offline["removed_reference_ids"]) & set(matches.values())
+    status = {o["new_id"]: (o["reference_id"], o["moved"]) for o in offline["objects"]}
+    matched = [o for o in gt["objects"] if status[o["new_id"]][0] == o["reference_id"]]
+    assert len(matched) >= 3 and all(status[o["new_id"]][1] == o["moved"] for o in matched)
