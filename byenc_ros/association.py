@@ -200,15 +200,14 @@ class AssociationState:
         else:
             # One "stay unmatched" column per row, worth just under its min score (a tie goes to the real pair);
             # "never matches" is worth more than all real pairs together, "no such option" less than none.
-            per_row = (min_score if isinstance(min_score, Mapping)
-                       else dict.fromkeys(new_ids.tolist(), float(min_score)))
-            bound = float(np.abs(combined).sum()) + 1.0
-            stay = np.full((n_new, n_new), -bound)
-            for row, new_id in enumerate(new_ids.tolist()):
-                if new_id in per_row:
-                    stay[row, row] = min(np.nextafter(float(per_row[new_id]), -np.inf), bound)
-            if not isinstance(min_score, Mapping):
-                stay[:] = stay.diagonal().max(initial=-bound)
+            if isinstance(min_score, Mapping):
+                bound = float(np.abs(combined).sum()) + 1.0
+                stay = np.full((n_new, n_new), -bound)
+                for row, new_id in enumerate(new_ids.tolist()):
+                    if new_id in min_score:
+                        stay[row, row] = min(np.nextafter(float(min_score[new_id]), -np.inf), bound)
+            else:
+                stay = np.full((n_new, n_new), np.nextafter(float(min_score), -np.inf))
             rows, cols = linear_sum_assignment(np.hstack([combined, stay]), maximize=True)
             real = cols < n_ref
             rows, cols = rows[real], cols[real]

@@ -233,14 +233,19 @@ def _reject_constant(name: str) -> None:
     raise PayloadError(f"invalid payload: {name} is not allowed (JSON has no NaN or Infinity)")
 
 
+def _load_json(text: str | bytes, name: str) -> Any:
+    """JSON text of the named payload -> Python values; PayloadError when it is not JSON (NaN included)."""
+    try:
+        return json.loads(text, parse_constant=_reject_constant)
+    except json.JSONDecodeError as exc:
+        raise PayloadError(f"{name} payload is not valid JSON: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise PayloadError(f"{name} payload is not UTF-8 text: {exc}") from exc
+
+
 def parse_votes(text: str | bytes) -> Votes:
     """Parse and validate a /byenc/votes JSON string; PayloadError (a ValueError) says what is wrong."""
-    try:
-        payload = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise PayloadError(f"votes payload is not valid JSON: {exc}") from exc
-    except UnicodeDecodeError as exc:
-        raise PayloadError(f"votes payload is not UTF-8 text: {exc}") from exc
+    payload = _load_json(text, "votes")
     _check_votes(payload)
     return Votes(
         stamp_sec=int(payload["stamp"]["sec"]),
@@ -313,12 +318,7 @@ def associations_payload(
 
 def parse_associations(text: str | bytes) -> dict[str, Any]:
     """Parse and validate a /byenc/associations JSON string; PayloadError says what is wrong."""
-    try:
-        payload = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise PayloadError(f"associations payload is not valid JSON: {exc}") from exc
-    except UnicodeDecodeError as exc:
-        raise PayloadError(f"associations payload is not UTF-8 text: {exc}") from exc
+    payload = _load_json(text, "associations")
     validate(payload, "associations")
     return payload
 
@@ -332,9 +332,6 @@ def place_checks_payload(evidence: PlaceEvidence, frames: int, stamp_ns: int) ->
 
 def parse_place_checks(text: str | bytes) -> PlaceEvidence:
     """Parse and validate a byenc/place_checks JSON string; PayloadError says what is wrong."""
-    try:
-        payload = json.loads(text, parse_constant=_reject_constant)
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise PayloadError(f"place checks payload is not valid JSON: {exc}") from exc
+    payload = _load_json(text, "place checks")
     validate(payload, "place_checks")
     return PlaceEvidence.from_payload(payload)

@@ -182,3 +182,13 @@ def test_place_checks_payload_round_trips_and_bad_ones_are_rejected():
     assert parse_place_checks(json.dumps(payload)) == evidence
     with pytest.raises(PayloadError, match="place_checks"):
         parse_place_checks(json.dumps({**payload, "free": {"0": 1}}))
+
+
+def test_per_row_new_object_options_are_chosen_optimally():
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1, 1, 2, 2, 2])  # 0.4 / 0.6
+    state.add_votes(11, [2, 2, 2, 2, 2])  # 0 / 1
+    assert state.assign().matches == {10: 1, 11: 2}
+    assert state.assign(min_score={10: 0.5}).matches == {11: 2}  # 10's best free pair (0.4) is below its option
+    assert state.assign(min_score={10: 0.3}).matches == {10: 1, 11: 2}
+    assert state.assign(min_score={11: float("inf")}).matches == {10: 2}  # 11 never matches: 10 takes 2
