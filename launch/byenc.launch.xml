@@ -14,6 +14,7 @@
     <push_ros_namespace namespace="$(var namespace)"/>
     <node pkg="byenc_ros" exec="mapper" name="mapper" output="screen">
       <param from="$(var params_file)"/>
+      <param name="model_dir" value="$(var model_dir)"/>
     </node>
     <node pkg="byenc_ros" exec="encoder" name="encoder" output="screen">
       <param from="$(var params_file)"/>

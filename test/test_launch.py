@@ -100,7 +100,7 @@ def test_every_param_a_node_sets_is_declared_by_that_node(root: ET.Element):
         named = {param.get("name"): param.get("value") for param in params[1:]}
         assert set(named) <= set(module.PARAMETERS), (node.get("exec"), set(named) - set(module.PARAMETERS))
         set_by_node[node.get("exec")] = named
-    assert set_by_node == {"mapper": {}, "encoder": {"model_dir": "$(var model_dir)"},
+    assert set_by_node == {"mapper": {"model_dir": "$(var model_dir)"}, "encoder": {"model_dir": "$(var model_dir)"},
                            "association": {"model_dir": "$(var model_dir)"}}
 
 
