@@ -11,6 +11,7 @@ import numpy as np
 
 from byenc_ros.association import Assignment
 from byenc_ros.open_world import ChangeReport
+from byenc_ros.registration import yaw_symmetries
 
 GT_FORMAT = "byenc-gt/1"
 
@@ -141,7 +142,8 @@ class OpenWorldReport:
     there but unseen) are the positives, predicted = removed_reference_ids. moved: over the objects matched to
     their true reference object. Relocalisation as in Living Scenes, over the correctly matched moved objects:
     RTE = distance between the predicted and the true motion of the reference centroid, RRE = angle of
-    R_pred^T R_true."""
+    R_pred^T R_true, taken up to the object's own symmetry (the smallest over the yaws that map its reference
+    cloud onto itself: a cube turned by 90 degrees is the same cube); rre_raw_deg without that."""
 
     method: str
     added: Detection = field(default_factory=Detection)
@@ -151,6 +153,7 @@ class OpenWorldReport:
     displacement_errors_m: list[float] = field(default_factory=list)
     rte_m: list[float] = field(default_factory=list)
     rre_deg: list[float] = field(default_factory=list)
+    rre_raw_deg: list[float] = field(default_factory=list)
     motion_of_unmoved_m: list[float] = field(default_factory=list)  # registered motion of the centroid [m]
     motion_of_moved_m: list[float] = field(default_factory=list)
 
@@ -162,6 +165,7 @@ class OpenWorldReport:
         self.displacement_errors_m += other.displacement_errors_m
         self.rte_m += other.rte_m
         self.rre_deg += other.rre_deg
+        self.rre_raw_deg += other.rre_raw_deg
         self.motion_of_unmoved_m += other.motion_of_unmoved_m
         self.motion_of_moved_m += other.motion_of_moved_m
 
@@ -181,7 +185,17 @@ def true_motion(item: dict) -> np.ndarray:
     return T
 
 
-def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, method: str) -> OpenWorldReport:
+def rotation_angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def yaw_matrix(yaw_deg: float) -> np.ndarray:
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, method: str,
+                      reference_clouds: dict[int, np.ndarray]) -> OpenWorldReport:
     """Score an assignment's open-world report against gt.json (see OpenWorldReport)."""
     report = OpenWorldReport(method)
     seen_new = {o["new_id"] for o in gt["objects"]} | set(gt["added"]) | set(gt["hidden_in_reference"])
@@ -206,8 +220,10 @@ def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, m
             predicted = change.motion.transform
             report.rte_m.append(float(np.linalg.norm(predicted[:3, :3] @ centre + predicted[:3, 3]
                                                      - truth[:3, :3] @ centre - truth[:3, 3])))
-            cosine = (np.trace(predicted[:3, :3].T @ truth[:3, :3]) - 1.0) / 2.0
-            report.rre_deg.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
+            error = predicted[:3, :3].T @ truth[:3, :3]
+            report.rre_raw_deg.append(rotation_angle_deg(error))
+            symmetries = yaw_symmetries(reference_clouds[item["reference_id"]])
+            report.rre_deg.append(min(rotation_angle_deg(error @ yaw_matrix(yaw)) for yaw in symmetries))
     return report
 
 
@@ -226,13 +242,14 @@ def open_world_table(reports: list[OpenWorldReport]) -> str:
 
     width = max(16, *(len(r.method) + 2 for r in reports))
     lines = [f"{'':<{width}} {'added P/R/F1':>18} {'removed P/R/F1':>18} {'moved acc':>12} {'disp err cm':>12} "
-             f"{'RTE cm':>7} {'RRE deg':>8} {'@10cm,10deg':>12} {'unmoved max/moved min cm':>25}"]
+             f"{'RTE cm':>7} {'RRE deg':>8} {'raw':>6} {'@10cm,10deg':>12} {'unmoved max/moved min cm':>25}"]
     for r in reports:
         def prf(d: Detection) -> str:
             return f"{d.precision:.2f}/{d.recall:.2f}/{d.f1:.2f}"
         moved = f"{r.moved_correct}/{r.moved_total}" if r.moved_total else "-"
         lines.append(f"{r.method:<{width}} {prf(r.added):>18} {prf(r.removed):>18} {moved:>12} "
                      f"{median(r.displacement_errors_m, 100):>12} {median(r.rte_m, 100):>7} {median(r.rre_deg):>8} "
+                     f"{median(r.rre_raw_deg):>6} "
                      f"{(f'{r.relocalised:.2f} ({len(r.rte_m)})' if r.rte_m else '-'):>12} "
                      f"{motion_range(r):>25}")
     return "\n".join(lines)

@@ -2,13 +2,14 @@
 
 Objects are moved upright (world z up) with any yaw, and each trial sees them from its own trajectory, so
 both clouds are partial. Coarse: align the centroids and try `yaw_steps` yaws about world z; fine: open3d
-point-to-point ICP from each of the best few yaws. Fitness is measured from the new cloud (the share of its
-points with a reference point within `max_distance_m`), so a partial new view of a complete reference is
-not penalised. Each fit scores its fitness minus `colour_weight` times the mean colour difference of matched
-points (colours divided by each cloud's mean, so exposure changes cancel): a box whose shape fits four yaws
-but whose faces differ in colour fits one. A truly symmetric object still fits several yaws equally well: of
-the fits within `tie_score` of the best, the smallest rotation is kept (an unmoved cylinder reports no
-rotation, not an arbitrary one).
+point-to-plane ICP from each of the best few yaws (a fit that runs off keeps its coarse start). Fitness is
+measured from the new cloud (the share of its points with a reference point within `max_distance_m`), so a
+partial new view of a complete reference is not penalised. Each fit scores its fitness, less its inlier rmse
+as a share of `max_distance_m`, less `colour_weight` times the mean colour difference of matched points
+(colours divided by each cloud's mean, so exposure changes cancel): a box whose shape fits four yaws but whose
+faces differ in colour fits one. A truly symmetric object still fits several yaws equally well: of the fits
+within `tie_score` of the best, the smallest rotation is kept (an unmoved cylinder reports no rotation, not
+an arbitrary one).
 """
 
 from __future__ import annotations
@@ -120,7 +121,26 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
         if np.linalg.norm(T[:3, :3] @ source_centre + T[:3, 3] - target_centre) > max(extent, max_distance_m):
             T = start  # ICP ran off (too few points to constrain it): keep the coarse fit
             result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
-        score = float(result.fitness) - colour_weight * colour_error(T)
+        score = float(result.fitness) - result.inlier_rmse / max_distance_m - colour_weight * colour_error(T)
         fits.append((score, RigidMotion(np.linalg.inv(T), float(result.fitness), float(result.inlier_rmse))))
     best = max(score for score, _ in fits)
     return min((fit for score, fit in fits if score >= best - tie_score), key=lambda fit: fit.rotation_deg)
+
+
+def yaw_symmetries(cloud: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = 0.01,
+                   min_fitness: float = 0.95) -> list[float]:
+    """Yaws [deg] about world z (through the centroid) that map the cloud onto itself: [0] for an object
+    without symmetry, [0, 90, 180, 270] for a cube, [0, 180] for a box, every 5 degrees for a cylinder or a
+    ball (it fits at every 30 degrees). Only these turns are tried: a small turn of a small object keeps its
+    points within max_distance_m and would pass for a symmetry."""
+    points = _point_cloud(cloud, voxel_size_m)
+    centre = np.asarray(points.get_center())
+
+    def fits(yaw: float) -> bool:
+        T = _yaw_about(centre, math.radians(yaw))
+        result = o3d.pipelines.registration.evaluate_registration(points, points, max_distance_m, T)
+        return result.fitness >= min_fitness
+
+    if all(fits(yaw) for yaw in range(30, 360, 30)):
+        return [float(yaw) for yaw in range(0, 360, 5)]
+    return [0.0, *(float(yaw) for yaw in (90, 180, 270) if fits(yaw))]

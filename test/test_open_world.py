@@ -16,7 +16,7 @@ from byenc_ros.frames import Frame
 from byenc_ros.methods import method_assignment, parse_method
 from byenc_ros.novelty import calibrate_novelty, novelty_score
 from byenc_ros.open_world import describe_changes, novel_ids
-from byenc_ros.registration import register
+from byenc_ros.registration import register, yaw_symmetries
 from byenc_ros.visibility import PlaceCheckConfig, PlaceChecker, PlaceEvidence
 from byenc_ros.wire import PayloadError, associations_payload, parse_place_checks, place_checks_payload, validate
 
@@ -65,12 +65,15 @@ def test_registration_recovers_a_known_rigid_motion_from_a_partial_view(yaw_deg:
 
 def test_a_symmetric_object_that_only_moved_reports_no_rotation_and_colour_breaks_the_symmetry():
     cube = box_surface(np.array([0.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 4000, (0.5, 0.5, 0.5))
-    shifted = moved(cube, yaw_motion(90.0, (0.5, 0.0, 0.0)))  # a 90 degree turn of a cube looks like none
+    resampled = box_surface(np.array([0.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 4000, (0.5, 0.5, 0.5))
+    shifted = moved(resampled, yaw_motion(90.0, (0.5, 0.0, 0.0)))  # a 90 degree turn of a cube looks like none
     motion = register(cube, shifted[:, :3])
     assert motion.rotation_deg < 3.0 and motion.moved_distance(cube[:, :3].mean(axis=0)) == pytest.approx(0.5, abs=0.01)
     painted = cube.copy()
     painted[painted[:, 0] > 0.049, 3:] = (0.9, 0.1, 0.1)  # one red face: now the turn is visible
-    turned = moved(painted, yaw_motion(90.0, (0.5, 0.0, 0.0)))
+    repainted = resampled.copy()
+    repainted[repainted[:, 0] > 0.049, 3:] = (0.9, 0.1, 0.1)
+    turned = moved(repainted, yaw_motion(90.0, (0.5, 0.0, 0.0)))
     assert abs(register(painted, turned).rotation_deg - 90.0) < 3.0
 
 
@@ -192,3 +195,12 @@ def test_per_row_new_object_options_are_chosen_optimally():
     assert state.assign(min_score={10: 0.5}).matches == {11: 2}  # 10's best free pair (0.4) is below its option
     assert state.assign(min_score={10: 0.3}).matches == {10: 1, 11: 2}
     assert state.assign(min_score={11: float("inf")}).matches == {10: 2}  # 11 never matches: 10 takes 2
+
+
+def test_yaw_symmetries_of_an_asymmetric_object_a_cube_and_a_cylinder():
+    assert yaw_symmetries(L_SHAPE) == [0.0]
+    cube = box_surface(np.array([0.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 4000, (0.5, 0.5, 0.5))
+    assert yaw_symmetries(cube) == [0.0, 90.0, 180.0, 270.0]
+    angle, height = RNG.uniform(0, 2 * np.pi, 4000), RNG.uniform(0, 0.1, 4000)
+    cylinder = np.column_stack([0.04 * np.cos(angle), 0.04 * np.sin(angle), height, np.full((4000, 3), 0.5)])
+    assert len(yaw_symmetries(cylinder)) == 72
