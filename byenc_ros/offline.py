@@ -19,7 +19,14 @@ from byenc_ros.frames import Frame
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.methods import method_assignment, method_provider, parse_method, provider_scores
 from byenc_ros.novelty import NoveltyThreshold
-from byenc_ros.open_world import DEFAULT_MOVED_THRESHOLD_M, ChangeReport, describe_changes, novel_ids
+from byenc_ros.open_world import (
+    DEFAULT_MOVED_THRESHOLD_M,
+    ChangeReport,
+    PairRegistrations,
+    describe_changes,
+    novel_ids,
+    verified_assignment,
+)
 from byenc_ros.scene_model import SceneModel
 from byenc_ros.visibility import PlaceChecker, place_config
 from byenc_ros.wire import associations_payload
@@ -61,21 +68,31 @@ def assign(
     weight: float = 1.0,
     clip_checkpoint: str | os.PathLike[str] | None = None,
     novelty: NoveltyThreshold | None = None,
+    registrations: PairRegistrations | None = None,
 ) -> Assignment:
-    """Final assignment of one method (see byenc_ros.methods) for a trial; with a novelty threshold, new
-    instances that are none of the reference objects take no reference id (open world)."""
+    """Final assignment of one method (see byenc_ros.methods) for a trial. Open world: with a novelty threshold,
+    new instances that are none of the reference objects take no reference id; with registrations, neither do
+    those whose cloud does not fit their match's (open_world.verified_assignment)."""
     parsed = parse_method(method)
     provider = method_provider(parsed, clip_checkpoint)
     other = None if provider is None else provider_scores(provider, trial.instance_map.instance_clouds(),
                                                           reference_clouds)
-    return method_assignment(parsed, trial.state, other, weight, novel_ids(trial.state, novelty))
+    novel = novel_ids(trial.state, novelty)
+    if registrations is None:
+        return method_assignment(parsed, trial.state, other, weight, novel)
+    return verified_assignment(parsed, trial.state, other, weight, novel, registrations)
 
 
-def trial_changes(trial: TrialAssociation, assignment: Assignment, reference_clouds: dict[int, np.ndarray],
+def trial_registrations(trial: TrialAssociation, reference_clouds: dict[int, np.ndarray]) -> PairRegistrations:
+    """Registrations of the trial's instance clouds with the reference ones, made once per pair on demand."""
+    return PairRegistrations(trial.instance_map.instance_clouds(), reference_clouds)
+
+
+def trial_changes(trial: TrialAssociation, assignment: Assignment, registrations: PairRegistrations,
                   moved_threshold_m: float = DEFAULT_MOVED_THRESHOLD_M) -> ChangeReport:
     """The open-world report (moved / added / removed / unseen) of a trial's assignment."""
-    return describe_changes(trial.state, assignment, trial.instance_map.instance_clouds(), reference_clouds,
-                            trial.places.evidence, moved_threshold_m, trial.places.config)
+    return describe_changes(trial.state, assignment, registrations, trial.places.evidence, moved_threshold_m,
+                            trial.places.config)
 
 
 def trial_payload(trial: TrialAssociation, method: str, assignment: Assignment, changes: ChangeReport | None = None,

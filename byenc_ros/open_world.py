@@ -3,7 +3,8 @@
 
 One function, `describe_changes`, makes the report for `evaluate` and the association node alike:
 - new instances whose novelty score is above the calibrated threshold (byenc_ros.novelty) take no reference
-  id: status "added" (the assignment leaves them out, see methods.method_assignment);
+  id: status "added" (the assignment leaves them out, see methods.method_assignment); so do those whose cloud
+  does not fit the cloud of the reference object they were matched to (`verified_assignment`);
 - a matched pair is registered (byenc_ros.registration): status "moved" when the motion carries the reference
   centroid farther than `moved_threshold_m`, else "unchanged";
 - an unmatched reference object is removed when the new trial looked at its old place and found it free
@@ -17,13 +18,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from byenc_ros.association import Assignment, AssociationState
-from byenc_ros.methods import MIN_CLOUD_POINTS
+from byenc_ros.association import Assignment, AssociationState, ScoreMatrix
+from byenc_ros.methods import MIN_CLOUD_POINTS, Method, method_assignment
 from byenc_ros.novelty import NoveltyThreshold, novelty_score
 from byenc_ros.registration import RigidMotion, register
 from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
 
 DEFAULT_MOVED_THRESHOLD_M = 0.10
+# a match whose clouds fit worse than this is another object (benchmark scene 5101: true pairs 0.96-1.00, the one
+# wrong pair of an added object with a removed one 0.43)
+DEFAULT_MIN_FITNESS = 0.8
 
 
 @dataclass(frozen=True)
@@ -72,11 +76,44 @@ def novel_ids(state: AssociationState, novelty: NoveltyThreshold | None) -> froz
     return frozenset(n for n in state.new_ids if novelty.is_new(novelty_score(state.observation_distances(n))))
 
 
+class PairRegistrations:
+    """Rigid motions of (new id, reference id) pairs, registered once each (None: a cloud is missing or small)."""
+
+    def __init__(self, new_clouds: Mapping[int, np.ndarray], reference_clouds: Mapping[int, np.ndarray]):
+        self.new_clouds, self.reference_clouds = new_clouds, reference_clouds
+        self._motions: dict[tuple[int, int], RigidMotion | None] = {}
+
+    def motion(self, new_id: int, reference_id: int) -> RigidMotion | None:
+        key = (int(new_id), int(reference_id))
+        if key not in self._motions:
+            new_cloud, reference_cloud = self.new_clouds.get(new_id), self.reference_clouds.get(reference_id)
+            usable = (new_cloud is not None and reference_cloud is not None
+                      and min(len(new_cloud), len(reference_cloud)) >= MIN_CLOUD_POINTS)
+            self._motions[key] = register(reference_cloud, new_cloud) if usable else None
+        return self._motions[key]
+
+
+def verified_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None, weight: float,
+                        novel: frozenset[int], registrations: PairRegistrations,
+                        min_fitness: float = DEFAULT_MIN_FITNESS, rounds: int = 3) -> Assignment:
+    """The method's assignment, with the geometric check of each match: a new instance whose cloud does not
+    fit its reference object's cloud (registration fitness below min_fitness: another shape) takes the new
+    object option too, and the assignment is made again (its reference object may then go to another one)."""
+    for _ in range(rounds):
+        assignment = method_assignment(method, state, other, weight, novel)
+        misfits = {new_id for new_id, reference_id in assignment.matches.items()
+                   if (motion := registrations.motion(new_id, reference_id)) is not None
+                   and motion.fitness < min_fitness}
+        if not misfits:
+            break
+        novel = novel | misfits
+    return method_assignment(method, state, other, weight, novel)
+
+
 def describe_changes(
     state: AssociationState,
     assignment: Assignment,
-    new_clouds: Mapping[int, np.ndarray],
-    reference_clouds: Mapping[int, np.ndarray],
+    registrations: PairRegistrations,
     evidence: PlaceEvidence,
     moved_threshold_m: float = DEFAULT_MOVED_THRESHOLD_M,
     place_config: PlaceCheckConfig = PlaceCheckConfig(),
@@ -85,16 +122,15 @@ def describe_changes(
     objects = {}
     for new_id in assignment.new_ids:
         reference_id = assignment.reference_of(new_id)
-        new_cloud, reference_cloud = new_clouds.get(new_id), reference_clouds.get(reference_id)
+        new_cloud = registrations.new_clouds.get(new_id)
+        reference_cloud = registrations.reference_clouds.get(reference_id)
         position = None if new_cloud is None else new_cloud[:, :3].mean(axis=0).astype(np.float64)
         reference_position = None if reference_cloud is None else reference_cloud[:, :3].mean(axis=0).astype(np.float64)
         motion = None
         if reference_id is None:
             status = "added"
         else:
-            usable = (new_cloud is not None and reference_cloud is not None
-                      and min(len(new_cloud), len(reference_cloud)) >= MIN_CLOUD_POINTS)
-            motion = register(reference_cloud, new_cloud) if usable else None
+            motion = registrations.motion(new_id, reference_id)
             distance = (motion.moved_distance(reference_position) if motion is not None
                         else None if position is None or reference_position is None
                         else float(np.linalg.norm(position - reference_position)))

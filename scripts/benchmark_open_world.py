@@ -31,7 +31,7 @@ from byenc_ros.evaluation import (  # noqa: E402
     success_table,
 )
 from byenc_ros.novelty import calibrate_novelty  # noqa: E402
-from byenc_ros.offline import assign, associate_trial, trial_changes  # noqa: E402
+from byenc_ros.offline import assign, associate_trial, trial_changes, trial_registrations  # noqa: E402
 from byenc_ros.scene_model import SceneModel  # noqa: E402
 
 METHODS = ("bye-majority", "bye", "bye+appearance")
@@ -49,12 +49,14 @@ def evaluate_scene(scene: Path) -> tuple[list[SuccessReport], list[OpenWorldRepo
     trial = associate_trial(model, TrialReader(scene / "new"))
     novelty = calibrate_novelty(model.bank)
     successes, open_world = [], []
+    registrations = trial_registrations(trial, model.reference_clouds)
     for method in METHODS:
-        for world, threshold in (("open", novelty), ("closed", None)):
-            assignment = assign(method, trial, model.reference_clouds, novelty=threshold)
+        for world in ("open", "closed"):
+            assignment = (assign(method, trial, model.reference_clouds, novelty=novelty, registrations=registrations)
+                          if world == "open" else assign(method, trial, model.reference_clouds))
             successes.append(success(gt, assignment, f"{method} {world}"))
             if world == "open":
-                changes = trial_changes(trial, assignment, model.reference_clouds)
+                changes = trial_changes(trial, assignment, registrations)
                 open_world.append(open_world_scores(gt, assignment, changes, method, model.reference_clouds))
     return successes, open_world, time.perf_counter() - started
 

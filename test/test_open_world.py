@@ -15,7 +15,13 @@ from byenc_ros.bank import MemoryBank
 from byenc_ros.frames import Frame
 from byenc_ros.methods import method_assignment, parse_method
 from byenc_ros.novelty import calibrate_novelty, novelty_score
-from byenc_ros.open_world import describe_changes, novel_ids
+from byenc_ros.open_world import (
+    DEFAULT_MIN_FITNESS,
+    PairRegistrations,
+    describe_changes,
+    novel_ids,
+    verified_assignment,
+)
 from byenc_ros.registration import register, yaw_symmetries
 from byenc_ros.visibility import PlaceCheckConfig, PlaceChecker, PlaceEvidence
 from byenc_ros.wire import PayloadError, associations_payload, parse_place_checks, place_checks_payload, validate
@@ -160,10 +166,11 @@ def test_change_report_and_payload_say_moved_unchanged_added_removed_and_unseen(
     new = {10: moved(reference[1], truth), 11: reference[2], 12: reference[3][::2], 13: shape + [0, 0, 1, 0, 0, 0]}
     evidence = PlaceEvidence()
     evidence.free[4] = 5
-    report = describe_changes(state, assignment, new, reference, evidence)
+    registrations = PairRegistrations(new, reference)
+    report = describe_changes(state, assignment, registrations, evidence)
     assert [report.objects[i].status for i in (10, 11, 12, 13)] == ["moved", "unchanged", "unchanged", "added"]
     assert report.removed_reference_ids == (4,) and report.unseen_reference_ids == ()
-    assert describe_changes(state, assignment, new, reference, PlaceEvidence()).unseen_reference_ids == (4,)
+    assert describe_changes(state, assignment, registrations, PlaceEvidence()).unseen_reference_ids == (4,)
     payload = associations_payload(state, 5, 0, final=True, method="bye", assignment=assignment, changes=report)
     validate(payload, "associations")
     by_id = {o["new_id"]: o for o in payload["objects"]}
@@ -204,3 +211,19 @@ def test_yaw_symmetries_of_an_asymmetric_object_a_cube_and_a_cylinder():
     angle, height = RNG.uniform(0, 2 * np.pi, 4000), RNG.uniform(0, 0.1, 4000)
     cylinder = np.column_stack([0.04 * np.cos(angle), 0.04 * np.sin(angle), height, np.full((4000, 3), 0.5)])
     assert len(yaw_symmetries(cylinder)) == 72
+
+
+def test_a_match_whose_clouds_do_not_fit_takes_the_new_object_option():
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1, 1, 1, 2])  # the votes say 10 is the cube 1, but 10 is a large plate
+    state.add_votes(11, [2, 2, 2, 1])
+    cube = box_surface(np.zeros(3), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    plate = box_surface(np.zeros(3), np.array([0.3, 0.2, 0.01]), 3000, (0.5, 0.5, 0.5))
+    new = {10: moved(plate, yaw_motion(0.0, (1.0, 0.0, 0.0))), 11: moved(L_SHAPE, yaw_motion(30.0, (0.5, 0.0, 0.0)))}
+    registrations = PairRegistrations(new, {1: cube, 2: L_SHAPE})
+    bye = parse_method("bye")
+    assert method_assignment(bye, state, None).matches == {10: 1, 11: 2}  # the votes alone
+    verified = verified_assignment(bye, state, None, 1.0, frozenset(), registrations)
+    assert verified.matches == {11: 2} and verified.unmatched_new_ids == (10,)
+    assert verified.unmatched_reference_ids == (1,)
+    assert registrations.motion(10, 1).fitness < DEFAULT_MIN_FITNESS <= registrations.motion(11, 2).fitness

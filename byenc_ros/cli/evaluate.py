@@ -24,7 +24,7 @@ from byenc_ros.evaluation import (
 )
 from byenc_ros.methods import DEFAULT_METHOD, METHODS
 from byenc_ros.novelty import calibrate_novelty
-from byenc_ros.offline import assign, associate_trial, trial_changes, trial_payload
+from byenc_ros.offline import assign, associate_trial, trial_changes, trial_payload, trial_registrations
 from byenc_ros.open_world import DEFAULT_MOVED_THRESHOLD_M
 from byenc_ros.scene_model import SceneModel
 from byenc_ros.scores import ScoreProviderError
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--closed-world", action="store_true",
                         help="the paper's closed world: every new instance may take a reference id (no novelty "
-                             "rejection); moved / removed are still reported")
+                             "rejection, no geometric check of the matches); moved / removed are still reported")
     parser.add_argument("--moved-threshold", type=float, default=DEFAULT_MOVED_THRESHOLD_M, metavar="M",
                         help=f"a matched object moved when its motion carries its centroid farther than M metres "
                              f"(default {DEFAULT_MOVED_THRESHOLD_M})")
@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             frames = tqdm(reader, desc=f"associate {args.bag.name}", unit="frame", disable=args.no_progress)
             trial = associate_trial(model, frames, args.k, map_config_from_args(args))
             novelty = None if args.closed_world else calibrate_novelty(model.bank, args.k)
+            registrations = trial_registrations(trial, model.reference_clouds)
             if novelty is None and not args.closed_world:
                 print(f"{model_dir}: the memory bank is too small to calibrate novelty: closed world", file=sys.stderr)
             arch = model.embedding.encoder.__class__.__name__
@@ -81,8 +82,9 @@ def main(argv: list[str] | None = None) -> int:
                 model_free = not method.startswith("bye")
                 if model_free and method in reported_model_free:
                     continue
-                assignment = assign(method, trial, model.reference_clouds, args.weight, args.clip_weights, novelty)
-                changes = trial_changes(trial, assignment, model.reference_clouds, args.moved_threshold)
+                assignment = assign(method, trial, model.reference_clouds, args.weight, args.clip_weights, novelty,
+                                    None if args.closed_world else registrations)
+                changes = trial_changes(trial, assignment, registrations, args.moved_threshold)
                 if n == 0 and method == args.method:
                     payload = trial_payload(trial, method, assignment, changes)
                     if args.map_png:

@@ -44,7 +44,13 @@ from byenc_ros.nodes.common import (
     spin_nodes,
 )
 from byenc_ros.novelty import NoveltyThreshold, calibrate_novelty
-from byenc_ros.open_world import DEFAULT_MOVED_THRESHOLD_M, describe_changes, novel_ids
+from byenc_ros.open_world import (
+    DEFAULT_MOVED_THRESHOLD_M,
+    PairRegistrations,
+    describe_changes,
+    novel_ids,
+    verified_assignment,
+)
 from byenc_ros.ros_messages import association_markers
 from byenc_ros.scene_model import ReferenceScene
 from byenc_ros.scores import ScoreProviderError
@@ -86,7 +92,8 @@ PARAMETERS: ParameterTable = {
     "idle_timeout_s": ParameterSpec(5.0, "publish the final assignment after this long without votes [s]",
                                     (0.1, 86400.0)),
     "novelty": ParameterSpec(True, "open world: new instances that are none of the reference objects (novelty score "
-                                   "above the threshold calibrated on the reference bank) take no reference id"),
+                                   "above the threshold calibrated on the reference bank; in the final message also "
+                                   "a cloud that does not fit its match's) take no reference id"),
     "moved_threshold_m": ParameterSpec(DEFAULT_MOVED_THRESHOLD_M, "a matched object whose registered motion carries "
                                                                   "its centroid farther than this is moved [m]",
                                        (0.0, 100.0)),
@@ -211,9 +218,12 @@ class AssociationNode(Node):
         """Publish the current assignment (and markers); returns the payload. The final one also says what
         moved (registering each matched pair) and which unmatched reference objects were removed."""
         with self._lock:
-            assignment = method_assignment(self.method, self.state, self.other, self.params.weight,
-                                           novel_ids(self.state, self.novelty))
-            changes = (describe_changes(self.state, assignment, self.new_clouds, self.reference_clouds, self.evidence,
+            novel = novel_ids(self.state, self.novelty)
+            registrations = PairRegistrations(self.new_clouds, self.reference_clouds)
+            assignment = (verified_assignment(self.method, self.state, self.other, self.params.weight, novel,
+                                              registrations) if final and self.params.novelty
+                          else method_assignment(self.method, self.state, self.other, self.params.weight, novel))
+            changes = (describe_changes(self.state, assignment, registrations, self.evidence,
                                         self.params.moved_threshold_m) if final else None)
             payload = associations_payload(self.state, *self._stamp, final=final, method=self.method.name,
                                            assignment=assignment, frames=self.frames, changes=changes)
