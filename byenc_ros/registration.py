@@ -2,7 +2,8 @@
 
 Objects are moved upright (world z up) with any yaw, and each trial sees them from its own trajectory, so
 both clouds are partial. Coarse: align the centroids and try `yaw_steps` yaws about world z; fine: open3d
-point-to-plane ICP from each of the best few yaws (a fit that runs off keeps its coarse start). Fitness is
+point-to-plane ICP from each of the best few yaws (a fit that runs off keeps its coarse start), and the chosen
+fit polished by ICP at half the voxel and distance (kept when no worse). Fitness is
 measured from the new cloud (the share of its points with a reference point within `max_distance_m`), so a
 partial new view of a complete reference is not penalised. Each fit scores its fitness, less its inlier rmse
 as a share of `max_distance_m`, less `colour_weight` times the mean colour difference of matched points
@@ -124,7 +125,24 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
         score = float(result.fitness) - result.inlier_rmse / max_distance_m - colour_weight * colour_error(T)
         fits.append((score, RigidMotion(np.linalg.inv(T), float(result.fitness), float(result.inlier_rmse))))
     best = max(score for score, _ in fits)
-    return min((fit for score, fit in fits if score >= best - tie_score), key=lambda fit: fit.rotation_deg)
+    chosen = min((fit for score, fit in fits if score >= best - tie_score), key=lambda fit: fit.rotation_deg)
+    return _refined(new, reference, chosen, voxel_size_m / 2.0, max_distance_m / 2.0, criteria)
+
+
+def _refined(new: np.ndarray, reference: np.ndarray, motion: RigidMotion, voxel_size_m: float,
+             max_distance_m: float, criteria: o3d.pipelines.registration.ICPConvergenceCriteria) -> RigidMotion:
+    """The motion polished by point-to-plane ICP at a finer scale (kept when the finer fit is no worse)."""
+    source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
+    for cloud in (source, target):
+        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
+    start = np.linalg.inv(motion.transform)
+    before = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, start)
+    result = o3d.pipelines.registration.registration_icp(
+        source, target, max_distance_m, start, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        criteria)
+    if result.fitness < before.fitness:
+        return motion
+    return RigidMotion(np.linalg.inv(result.transformation), motion.fitness, motion.rmse)
 
 
 def yaw_symmetries(cloud: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = 0.01,

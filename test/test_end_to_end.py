@@ -23,7 +23,7 @@ from ros_helpers import NodeProcess, Probe, environment, installed, ros_environm
 from byenc_ros.association import Assignment
 from byenc_ros.bag_io import TrialReader
 from byenc_ros.cli import evaluate, trainer
-from byenc_ros.offline import associate_trial, trial_changes
+from byenc_ros.offline import associate_trial, trial_changes, trial_registrations
 from byenc_ros.scene_model import SceneModel
 from byenc_ros.sim.simulator import simulate
 
@@ -234,7 +234,7 @@ def test_the_open_world_report_agrees_with_the_scene(offline: dict, scene: Path,
     truth = Assignment(trial.state.new_ids, references, np.zeros((0, 0)), matches,
                        tuple(n for n in trial.state.new_ids if n not in matches),
                        tuple(r for r in references if r not in matches.values()))
-    changes = trial_changes(trial, truth, scene_model.reference_clouds)
+    changes = trial_changes(trial, truth, trial_registrations(trial, scene_model.reference_clouds))
     assert gt["removed"] and set(changes.removed_reference_ids) == set(gt["removed"])
     assert all(changes.objects[o["new_id"]].moved == o["moved"] for o in gt["objects"])
     assert not set(offline["removed_reference_ids"]) & set(matches.values())
