@@ -105,7 +105,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
                    if (motion := registrations.motion(new_id, reference_id)) is not None
                    and motion.fitness < min_fitness}
         if not misfits:
-            break
+            return assignment
         novel = novel | misfits
     return method_assignment(method, state, other, weight, novel)
 

@@ -89,8 +89,8 @@ def main(argv: list[str] | None = None) -> int:
                     payload = trial_payload(trial, method, assignment, changes)
                     if args.map_png:
                         args.map_png.parent.mkdir(parents=True, exist_ok=True)
-                        draw_changes_map(model.reference_clouds, trial.instance_map.instance_clouds(), changes,
-                                         args.map_png, f"{args.bag.name}: {method}")
+                        draw_changes_map(model.reference_clouds, registrations.new_clouds, changes, args.map_png,
+                                         f"{args.bag.name}: {method}")
                         print(f"wrote {args.map_png}")
                 if gt and method in args.methods:
                     name = method if model_free else f"{label} {method}"

@@ -134,6 +134,7 @@ class AssociationNode(Node):
         self.frames = 0
         self.other: ScoreMatrix | None = None
         self.new_clouds: dict[int, np.ndarray] = {}
+        self.new_centroids: dict[int, np.ndarray] = {}
         self._stamp = (0, 0)
         self._last_votes_s: float | None = None
         self._changed = False
@@ -185,9 +186,10 @@ class AssociationNode(Node):
         except ConversionError as error:
             self.problems.warn(f"instance map rejected: {error}")
             return
+        centroids = {i: cloud[:, :3].mean(axis=0) for i, cloud in clouds.items()}
         other = None if self.provider is None else provider_scores(self.provider, clouds, self.reference_clouds)
         with self._lock:
-            self.new_clouds, self.other, self._changed = clouds, other, True
+            self.new_clouds, self.new_centroids, self.other, self._changed = clouds, centroids, other, True
 
     def _on_place_checks(self, message: String) -> None:
         try:
@@ -227,9 +229,8 @@ class AssociationNode(Node):
                                         self.params.moved_threshold_m) if final else None)
             payload = associations_payload(self.state, *self._stamp, final=final, method=self.method.name,
                                            assignment=assignment, frames=self.frames, changes=changes)
-            centroids = {i: cloud[:, :3].mean(axis=0) for i, cloud in self.new_clouds.items()}
-            markers = association_markers(payload, centroids, self.reference_centroids, self.reference_clouds,
-                                          self.params.world_frame)
+            markers = association_markers(payload, self.new_centroids, self.reference_centroids,
+                                          self.reference_clouds, self.params.world_frame)
             self._changed = False
         self.associations_publisher.publish(String(data=json.dumps(payload)))
         self.markers_publisher.publish(markers)
