@@ -7,7 +7,7 @@ give the same assignment offline and live.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +24,9 @@ def _unique_ids(ids: Sequence[int] | np.ndarray, what: str) -> np.ndarray:
     if (array < 1).any():
         raise ValueError(f"{what} must be >= 1 (0 means no instance), got {array.tolist()}")
     return array
+
+
+SUPPORTED = 1e-9  # the "new object" option of a row with excluded pairs: any pair with a positive score beats it
 
 
 @dataclass(frozen=True)
@@ -170,6 +173,7 @@ class AssociationState:
         other: ScoreMatrix | None = None,
         weight: float = 1.0,
         min_score: float | Mapping[int, float] | None = None,
+        excluded: Collection[tuple[int, int]] = (),
     ) -> Assignment:
         """Hungarian assignment maximising the sum of A = A_BYE + weight * other.
 
@@ -178,7 +182,8 @@ class AssociationState:
         option: a new instance stays unmatched rather than take a pair scoring below it (chosen optimally, not
         by dropping pairs afterwards); one number for every row, or {new id: score} (rows not in it have no
         such option; float("inf"): the row never matches); None (default) matches as many pairs as possible,
-        as in the paper."""
+        as in the paper. excluded: (new id, reference id) pairs that may not match; such a row takes another
+        pair with a positive score or, without a min score of its own, the "new object" option."""
         if not np.isfinite(weight) or weight < 0:
             raise ValueError(f"weight must be finite and >= 0, got {weight}")
         if isinstance(min_score, int | float) and not np.isfinite(min_score):
@@ -195,8 +200,19 @@ class AssociationState:
         if other is not None:
             combined += weight * other.aligned(new_ids, self._reference_ids)
         n_new, n_ref = combined.shape
+        objective = combined.copy()
+        if excluded:
+            bound = float(np.abs(combined).sum()) + 1.0
+            row_of = {int(n): row for row, n in enumerate(new_ids)}
+            col_of = {int(r): col for col, r in enumerate(self._reference_ids)}
+            pairs = [(row_of[n], col_of[r]) for n, r in excluded if n in row_of and r in col_of]
+            for row, col in pairs:
+                objective[row, col] = -3.0 * bound  # worse than any option, "no option" included
+            options = ({} if min_score is None else dict.fromkeys(new_ids.tolist(), float(min_score))
+                       if isinstance(min_score, int | float) else dict(min_score))
+            min_score = {**{int(new_ids[row]): SUPPORTED for row, _ in pairs}, **options}
         if min_score is None:
-            rows, cols = linear_sum_assignment(combined, maximize=True)
+            rows, cols = linear_sum_assignment(objective, maximize=True)
         else:
             # One "stay unmatched" column per row, worth just under its min score (a tie goes to the real pair);
             # "never matches" is worth more than all real pairs together, "no such option" less than none.
@@ -208,7 +224,7 @@ class AssociationState:
                         stay[row, row] = min(np.nextafter(float(min_score[new_id]), -np.inf), bound)
             else:
                 stay = np.full((n_new, n_new), np.nextafter(float(min_score), -np.inf))
-            rows, cols = linear_sum_assignment(np.hstack([combined, stay]), maximize=True)
+            rows, cols = linear_sum_assignment(np.hstack([objective, stay]), maximize=True)
             real = cols < n_ref
             rows, cols = rows[real], cols[real]
         matches = {int(new_ids[r]): int(self._reference_ids[c]) for r, c in zip(rows, cols, strict=True)}

@@ -11,7 +11,6 @@ import numpy as np
 
 from byenc_ros.association import Assignment
 from byenc_ros.open_world import ChangeReport
-from byenc_ros.registration import yaw_symmetries
 
 GT_FORMAT = "byenc-gt/1"
 
@@ -142,8 +141,8 @@ class OpenWorldReport:
     there but unseen) are the positives, predicted = removed_reference_ids. moved: over the objects matched to
     their true reference object. Relocalisation as in Living Scenes, over the correctly matched moved objects:
     RTE = distance between the predicted and the true motion of the reference centroid, RRE = angle of
-    R_pred^T R_true, taken up to the object's own symmetry (the smallest over the yaws that map its reference
-    cloud onto itself: a cube turned by 90 degrees is the same cube); rre_raw_deg without that."""
+    R_pred^T R_true, taken up to the object's own symmetry (the smallest over gt's `symmetry_yaws_deg`, the yaws
+    that map its mesh onto itself: a cube turned by 90 degrees is the same cube); rre_raw_deg without that."""
 
     method: str
     added: Detection = field(default_factory=Detection)
@@ -194,8 +193,7 @@ def yaw_matrix(yaw_deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, method: str,
-                      reference_clouds: dict[int, np.ndarray]) -> OpenWorldReport:
+def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, method: str) -> OpenWorldReport:
     """Score an assignment's open-world report against gt.json (see OpenWorldReport)."""
     report = OpenWorldReport(method)
     seen_new = {o["new_id"] for o in gt["objects"]} | set(gt["added"]) | set(gt["hidden_in_reference"])
@@ -222,8 +220,7 @@ def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, m
                                                      - truth[:3, :3] @ centre - truth[:3, 3])))
             error = predicted[:3, :3].T @ truth[:3, :3]
             report.rre_raw_deg.append(rotation_angle_deg(error))
-            symmetries = yaw_symmetries(reference_clouds[item["reference_id"]])
-            report.rre_deg.append(min(rotation_angle_deg(error @ yaw_matrix(yaw)) for yaw in symmetries))
+            report.rre_deg.append(min(rotation_angle_deg(error @ yaw_matrix(yaw)) for yaw in item["symmetry_yaws_deg"]))
     return report
 
 

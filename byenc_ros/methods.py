@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Collection
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,11 +61,13 @@ def provider_scores(provider: ScoreProvider, new_clouds: dict[int, np.ndarray],
     return provider.score_matrix(usable_clouds(new_clouds), usable_clouds(reference_clouds))
 
 
-def majority_assignment(state: AssociationState, novel: frozenset[int] = frozenset()) -> Assignment:
-    """The paper's BYE-only rule: each new instance takes its majority reference id (may repeat); novel ones none."""
-    shares = state.probabilities()
+def majority_assignment(state: AssociationState, novel: frozenset[int] = frozenset(),
+                        excluded: Collection[tuple[int, int]] = ()) -> Assignment:
+    """The paper's BYE-only rule: each new instance takes its majority reference id (may repeat); novel ones and
+    those whose majority pair is excluded none."""
+    shares, excluded = state.probabilities(), set(excluded)
     matches = {new_id: state.majority(new_id) for new_id in state.new_ids if new_id not in novel}
-    matches = {n: r for n, r in matches.items() if r is not None}
+    matches = {n: r for n, r in matches.items() if r is not None and (n, r) not in excluded}
     return Assignment(
         new_ids=state.new_ids, reference_ids=state.reference_ids,
         scores=shares.aligned(np.array(state.new_ids, np.int64), np.array(state.reference_ids, np.int64)),
@@ -74,13 +77,15 @@ def majority_assignment(state: AssociationState, novel: frozenset[int] = frozens
 
 
 def method_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None,
-                      weight: float = 1.0, novel: frozenset[int] = frozenset()) -> Assignment:
+                      weight: float = 1.0, novel: frozenset[int] = frozenset(),
+                      excluded: Collection[tuple[int, int]] = ()) -> Assignment:
     """The assignment of a method from the vote tallies and, for a provider method, A_other (None: not yet
     scored, the votes alone decide). New instances in `novel` (byenc_ros.open_world.novel_ids) take their
-    "new object" option: no reference id; a provider alone has no votes, hence no novelty, and ignores it."""
+    "new object" option: no reference id; a provider alone has no votes, hence no novelty, and ignores it.
+    excluded: (new id, reference id) pairs that may not match (AssociationState.assign)."""
     if method.name == "bye-majority":
-        return majority_assignment(state, novel)
+        return majority_assignment(state, novel, excluded)
     if not method.votes:
-        return AssociationState(state.reference_ids).assign(other)
+        return AssociationState(state.reference_ids).assign(other, excluded=excluded)
     return state.assign(other if method.provider else None, weight=weight,
-                        min_score=dict.fromkeys(novel, float("inf")) if novel else None)
+                        min_score=dict.fromkeys(novel, float("inf")) if novel else None, excluded=excluded)

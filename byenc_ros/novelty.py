@@ -7,8 +7,10 @@ same score is computed against the bank itself with that object's observations f
 per-object scores: above it, an instance is new. Leaving each object out entirely ("never seen") was tried as
 the other side of the threshold and dropped: near-duplicate twins make unseen objects look known, which pulled
 the threshold below the new-trial scores of known objects (dev scenes 7001 and 5101: 7 of 22 known objects
-rejected); known objects in a new trial scored up to 1.4x the 90th percentile of their calibration scores,
-added ones from 1.6x up on the same scenes, hence the margin of 1.5.
+rejected). The margin is 3: the threshold only rejects what is clearly none of the reference objects, and the
+geometric check of each match (byenc_ros.open_world.verified_assignment) decides the rest; on the dev scenes
+5102-5106 and 5201-5205, margins 1.5 and 2 rejected 1-3 known objects (known objects in a new trial score up
+to 1.4x the 90th percentile of their calibration scores) and 3 and 4 none, with the same added objects caught.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ def novelty_score(observation_distances: Sequence[float]) -> float | None:
 
 
 def calibrate_novelty(bank: MemoryBank, k: int = DEFAULT_K, window: int = 15, per_object: int = 30,
-                      known_quantile: float = 0.9, margin: float = 1.5, seed: int = 0) -> NoveltyThreshold | None:
+                      known_quantile: float = 0.9, margin: float = 3.0, seed: int = 0) -> NoveltyThreshold | None:
     """Threshold from the bank alone (see the module docstring); None when the bank is too small to calibrate
     one (fewer than 2 objects with more than 2 window + k observations). window: observations of the same
     object within this many positions of the query (in bank order, i.e. time order) are left out as nearby."""

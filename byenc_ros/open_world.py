@@ -7,8 +7,8 @@ One function, `describe_changes`, makes the report for `evaluate` and the associ
   does not fit the cloud of the reference object they were matched to (`verified_assignment`);
 - a matched pair is registered (byenc_ros.registration): status "moved" when the motion carries the reference
   centroid farther than `moved_threshold_m`, else "unchanged";
-- an unmatched reference object is removed when the new trial looked at its old place and found it free
-  (byenc_ros.visibility), else unseen.
+- an unmatched reference object is removed when the new trial looked at its old place and found it free, or
+  filled by another matched object (byenc_ros.visibility), else unseen.
 """
 
 from __future__ import annotations
@@ -25,9 +25,9 @@ from byenc_ros.registration import RigidMotion, register
 from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
 
 DEFAULT_MOVED_THRESHOLD_M = 0.10
-# a match whose clouds fit worse than this is another object (benchmark scene 5101: true pairs 0.96-1.00, the one
-# wrong pair of an added object with a removed one 0.43)
-DEFAULT_MIN_FITNESS = 0.8
+# a match whose clouds cover each other less than this is another object (dev scenes 5102-5106, 5201-5205: true
+# pairs 0.90-1.00; added objects matched to removed ones 0.05-0.87)
+DEFAULT_MIN_OVERLAP = 0.88
 
 
 @dataclass(frozen=True)
@@ -95,19 +95,20 @@ class PairRegistrations:
 
 def verified_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None, weight: float,
                         novel: frozenset[int], registrations: PairRegistrations,
-                        min_fitness: float = DEFAULT_MIN_FITNESS, rounds: int = 3) -> Assignment:
-    """The method's assignment, with the geometric check of each match: a new instance whose cloud does not
-    fit its reference object's cloud (registration fitness below min_fitness: another shape) takes the new
-    object option too, and the assignment is made again (its reference object may then go to another one)."""
+                        min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4) -> Assignment:
+    """The method's assignment, with the geometric check of each match: a pair whose clouds do not cover each
+    other (registration overlap below min_overlap: another shape or size) may not match, and the assignment is
+    made again (the new instance may then take another reference object, or none: "added")."""
+    excluded: set[tuple[int, int]] = set()
     for _ in range(rounds):
-        assignment = method_assignment(method, state, other, weight, novel)
-        misfits = {new_id for new_id, reference_id in assignment.matches.items()
+        assignment = method_assignment(method, state, other, weight, novel, excluded)
+        misfits = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
                    if (motion := registrations.motion(new_id, reference_id)) is not None
-                   and motion.fitness < min_fitness}
+                   and motion.overlap < min_overlap}
         if not misfits:
             return assignment
-        novel = novel | misfits
-    return method_assignment(method, state, other, weight, novel)
+        excluded |= misfits
+    return method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in excluded}, excluded)
 
 
 def describe_changes(
@@ -138,5 +139,6 @@ def describe_changes(
         objects[new_id] = ObjectChange(new_id, reference_id, status, position, reference_position, motion,
                                        novelty_score(state.observation_distances(new_id)))
     unmatched = assignment.unmatched_reference_ids
-    removed = tuple(r for r in unmatched if evidence.removed(r, place_config))
+    matched = set(assignment.matches)
+    removed = tuple(r for r in unmatched if evidence.removed(r, place_config, matched))
     return ChangeReport(objects, removed, tuple(r for r in unmatched if r not in removed))

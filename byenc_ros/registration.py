@@ -26,12 +26,20 @@ from byenc_ros.conversions import rotation_to_quaternion
 
 @dataclass(frozen=True)
 class RigidMotion:
-    """transform: (4, 4) world-frame motion taking the reference cloud onto the new one; fitness in [0, 1],
-    rmse of the inlier distances [m]."""
+    """transform: (4, 4) world-frame motion taking the reference cloud onto the new one; fitness: share of the
+    new cloud's points with a moved reference point within the registration's max distance; reverse_fitness:
+    the same share of the moved reference cloud's points (low when the reference object is larger or of
+    another shape); rmse of the new points' inlier distances [m]."""
 
     transform: np.ndarray
     fitness: float
     rmse: float
+    reverse_fitness: float
+
+    @property
+    def overlap(self) -> float:
+        """The smaller of the two fitnesses: how well the two clouds cover each other."""
+        return min(self.fitness, self.reverse_fitness)
 
     @property
     def translation(self) -> np.ndarray:
@@ -40,8 +48,7 @@ class RigidMotion:
     @property
     def rotation_deg(self) -> float:
         """Angle of the rotation part [deg]."""
-        cosine = (np.trace(self.transform[:3, :3]) - 1.0) / 2.0
-        return math.degrees(math.acos(float(np.clip(cosine, -1.0, 1.0))))
+        return _rotation_deg(self.transform[:3, :3])
 
     def moved_distance(self, point: np.ndarray) -> float:
         """How far the motion carries a point (e.g. the reference centroid) [m]."""
@@ -51,7 +58,8 @@ class RigidMotion:
         """{"translation": [x, y, z], "rotation_xyzw": [x, y, z, w], "fitness", "rmse"} for the payload."""
         return {"translation": [float(v) for v in self.translation],
                 "rotation_xyzw": list(rotation_to_quaternion(self.transform[:3, :3])),
-                "fitness": float(self.fitness), "rmse": float(self.rmse)}
+                "fitness": float(self.fitness), "reverse_fitness": float(self.reverse_fitness),
+                "rmse": float(self.rmse)}
 
 
 def _point_cloud(points: np.ndarray, voxel_size_m: float) -> o3d.geometry.PointCloud:
@@ -123,42 +131,27 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
             T = start  # ICP ran off (too few points to constrain it): keep the coarse fit
             result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
         score = float(result.fitness) - result.inlier_rmse / max_distance_m - colour_weight * colour_error(T)
-        fits.append((score, RigidMotion(np.linalg.inv(T), float(result.fitness), float(result.inlier_rmse))))
+        fits.append((score, T))
     best = max(score for score, _ in fits)
-    chosen = min((fit for score, fit in fits if score >= best - tie_score), key=lambda fit: fit.rotation_deg)
-    return _refined(new, reference, chosen, voxel_size_m / 2.0, max_distance_m / 2.0, criteria)
+    chosen = min((T for score, T in fits if score >= best - tie_score), key=lambda T: _rotation_deg(T[:3, :3]))
+    T = _refined(new, reference, chosen, voxel_size_m / 2.0, max_distance_m / 2.0, criteria)
+    forward = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
+    reverse = o3d.pipelines.registration.evaluate_registration(target, source, max_distance_m, np.linalg.inv(T))
+    return RigidMotion(np.linalg.inv(T), float(forward.fitness), float(forward.inlier_rmse), float(reverse.fitness))
 
 
-def _refined(new: np.ndarray, reference: np.ndarray, motion: RigidMotion, voxel_size_m: float,
-             max_distance_m: float, criteria: o3d.pipelines.registration.ICPConvergenceCriteria) -> RigidMotion:
-    """The motion polished by point-to-plane ICP at a finer scale (kept when the finer fit is no worse)."""
+def _rotation_deg(R: np.ndarray) -> float:
+    return math.degrees(math.acos(float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def _refined(new: np.ndarray, reference: np.ndarray, start: np.ndarray, voxel_size_m: float, max_distance_m: float,
+             criteria: o3d.pipelines.registration.ICPConvergenceCriteria) -> np.ndarray:
+    """A new -> reference transform polished by point-to-plane ICP at a finer scale (kept when no worse)."""
     source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
     for cloud in (source, target):
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
-    start = np.linalg.inv(motion.transform)
     before = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, start)
     result = o3d.pipelines.registration.registration_icp(
         source, target, max_distance_m, start, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
         criteria)
-    if result.fitness < before.fitness:
-        return motion
-    return RigidMotion(np.linalg.inv(result.transformation), motion.fitness, motion.rmse)
-
-
-def yaw_symmetries(cloud: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = 0.01,
-                   min_fitness: float = 0.95) -> list[float]:
-    """Yaws [deg] about world z (through the centroid) that map the cloud onto itself: [0] for an object
-    without symmetry, [0, 90, 180, 270] for a cube, [0, 180] for a box, every 5 degrees for a cylinder or a
-    ball (it fits at every 30 degrees). Only these turns are tried: a small turn of a small object keeps its
-    points within max_distance_m and would pass for a symmetry."""
-    points = _point_cloud(cloud, voxel_size_m)
-    centre = np.asarray(points.get_center())
-
-    def fits(yaw: float) -> bool:
-        T = _yaw_about(centre, math.radians(yaw))
-        result = o3d.pipelines.registration.evaluate_registration(points, points, max_distance_m, T)
-        return result.fitness >= min_fitness
-
-    if all(fits(yaw) for yaw in range(30, 360, 30)):
-        return [float(yaw) for yaw in range(0, 360, 5)]
-    return [0.0, *(float(yaw) for yaw in (90, 180, 270) if fits(yaw))]
+    return start if result.fitness < before.fitness else result.transformation

@@ -5,15 +5,19 @@ fall inside the image at a usable depth, a point is *free* when the measured dep
 surface was (the camera sees through the old place), *occupied* when the measured depth is at the surface,
 and *occluded* when something nearer hides it (no evidence either way). A frame counts as free for the
 object when at least `min_points` points are free or occupied and `free_fraction` of them are free, as
-occupied when `occupied_fraction` of them are occupied. An unmatched reference object is removed when at
-least `min_free_frames` frames found its place free and more frames found it free than occupied; otherwise
-it is unseen.
+occupied when `occupied_fraction` of them are occupied; an occupied frame also notes which new instance the
+mask shows there (the majority label of the occupied points, 0 for no mask). A place that another object now
+fills, or where only unsegmented surface lies at the old depth (the support a flat object stood on), is no
+evidence that the old object is still there: frames occupied by a new instance that is matched to another
+reference object, or by no mask, count as free. An unmatched reference object is removed when at least
+`min_free_frames` frames found its place free (so counted) and more frames found it free than occupied;
+otherwise it is unseen.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,27 +40,45 @@ class PlaceCheckConfig:
 
 @dataclass
 class PlaceEvidence:
-    """Per reference id, the new-trial frames that found its old place free / occupied."""
+    """Per reference id, the new-trial frames that found its old place free / occupied, and of the occupied
+    ones, how many showed which new instance there (occupied_by[reference id][new id], 0 = no mask)."""
 
     free: Counter = field(default_factory=Counter)
     occupied: Counter = field(default_factory=Counter)
+    occupied_by: dict[int, Counter] = field(default_factory=dict)
 
-    def removed(self, reference_id: int, config: PlaceCheckConfig) -> bool:
-        free, occupied = self.free[reference_id], self.occupied[reference_id]
+    def removed(self, reference_id: int, config: PlaceCheckConfig, others: Collection[int] = ()) -> bool:
+        """others: new instances matched to other reference objects (where they stand, this one is not)."""
+        filled = sum(n for new_id, n in self.occupied_by.get(reference_id, {}).items()
+                     if new_id in others or new_id == 0)
+        free, occupied = self.free[reference_id] + filled, self.occupied[reference_id] - filled
         return free >= config.min_free_frames and free > occupied
+
+    def add(self, reference_id: int, verdict: str, new_id: int = 0) -> None:
+        if verdict == "free":
+            self.free[reference_id] += 1
+        else:
+            self.occupied[reference_id] += 1
+            self.occupied_by.setdefault(reference_id, Counter())[new_id] += 1
 
     def merge(self, other: PlaceEvidence) -> None:
         self.free.update(other.free)
         self.occupied.update(other.occupied)
+        for reference_id, by in other.occupied_by.items():
+            self.occupied_by.setdefault(reference_id, Counter()).update(by)
 
-    def to_payload(self) -> dict[str, dict[str, int]]:
+    def to_payload(self) -> dict[str, dict]:
         return {"free": {str(i): n for i, n in sorted(self.free.items())},
-                "occupied": {str(i): n for i, n in sorted(self.occupied.items())}}
+                "occupied": {str(i): n for i, n in sorted(self.occupied.items())},
+                "occupied_by": {str(i): {str(n): c for n, c in sorted(by.items())}
+                                for i, by in sorted(self.occupied_by.items())}}
 
     @classmethod
-    def from_payload(cls, payload: Mapping[str, Mapping[str, int]]) -> PlaceEvidence:
+    def from_payload(cls, payload: Mapping[str, Mapping]) -> PlaceEvidence:
         return cls(Counter({int(i): int(n) for i, n in payload["free"].items()}),
-                   Counter({int(i): int(n) for i, n in payload["occupied"].items()}))
+                   Counter({int(i): int(n) for i, n in payload["occupied"].items()}),
+                   {int(i): Counter({int(n): int(c) for n, c in by.items()})
+                    for i, by in payload.get("occupied_by", {}).items()})
 
 
 def place_config(map_config: MapConfig) -> PlaceCheckConfig:
@@ -79,8 +101,9 @@ class PlaceChecker:
         self.evidence = PlaceEvidence()
         self.frames = 0
 
-    def frame_verdicts(self, frame: Frame) -> dict[int, str]:
-        """{reference id: "free" | "occupied"} for the objects whose old place this frame shows."""
+    def frame_verdicts(self, frame: Frame) -> dict[int, tuple[str, int]]:
+        """{reference id: ("free", 0) | ("occupied", new instance id there)} for the objects whose old place
+        this frame shows."""
         config = self.config
         R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
         K, height, width = frame.K, frame.height, frame.width
@@ -97,24 +120,26 @@ class PlaceChecker:
             inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
             if inside.sum() < config.min_points:
                 continue
-            measured = frame.depth_m[v[inside], u[inside]]
-            z = z[inside]
+            v, u, z = v[inside], u[inside], z[inside]
+            measured = frame.depth_m[v, u]
             valid = np.isfinite(measured) & (measured > 0)
             free = int((valid & (measured > z + config.margin_m)).sum())
-            occupied = int((valid & (np.abs(measured - z) <= config.margin_m)).sum())
+            at_surface = valid & (np.abs(measured - z) <= config.margin_m)
+            occupied = int(at_surface.sum())
             seen = free + occupied
             if seen < config.min_points:
                 continue
             if free >= config.free_fraction * seen:
-                verdicts[reference_id] = "free"
+                verdicts[reference_id] = ("free", 0)
             elif occupied >= config.occupied_fraction * seen:
-                verdicts[reference_id] = "occupied"
+                labels, counts = np.unique(frame.instances[v[at_surface], u[at_surface]], return_counts=True)
+                verdicts[reference_id] = ("occupied", int(labels[np.argmax(counts)]))
         return verdicts
 
-    def update(self, frame: Frame) -> dict[int, str]:
+    def update(self, frame: Frame) -> dict[int, tuple[str, int]]:
         """Add one new-trial frame's verdicts to the evidence; returns them."""
         verdicts = self.frame_verdicts(frame)
-        for reference_id, verdict in verdicts.items():
-            (self.evidence.free if verdict == "free" else self.evidence.occupied)[reference_id] += 1
+        for reference_id, (verdict, new_id) in verdicts.items():
+            self.evidence.add(reference_id, verdict, new_id)
         self.frames += 1
         return verdicts

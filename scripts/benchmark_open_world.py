@@ -57,7 +57,7 @@ def evaluate_scene(scene: Path) -> tuple[list[SuccessReport], list[OpenWorldRepo
             successes.append(success(gt, assignment, f"{method} {world}"))
             if world == "open":
                 changes = trial_changes(trial, assignment, registrations)
-                open_world.append(open_world_scores(gt, assignment, changes, method, model.reference_clouds))
+                open_world.append(open_world_scores(gt, assignment, changes, method))
     return successes, open_world, time.perf_counter() - started
 
 

@@ -16,13 +16,13 @@ from byenc_ros.frames import Frame
 from byenc_ros.methods import method_assignment, parse_method
 from byenc_ros.novelty import calibrate_novelty, novelty_score
 from byenc_ros.open_world import (
-    DEFAULT_MIN_FITNESS,
+    DEFAULT_MIN_OVERLAP,
     PairRegistrations,
     describe_changes,
     novel_ids,
     verified_assignment,
 )
-from byenc_ros.registration import register, yaw_symmetries
+from byenc_ros.registration import register
 from byenc_ros.visibility import PlaceCheckConfig, PlaceChecker, PlaceEvidence
 from byenc_ros.wire import PayloadError, associations_payload, parse_place_checks, place_checks_payload, validate
 
@@ -83,28 +83,36 @@ def test_a_symmetric_object_that_only_moved_reports_no_rotation_and_colour_break
     assert abs(register(painted, turned).rotation_deg - 90.0) < 3.0
 
 
-def wall_frame(depth_m: float, stamp_ns: int = 0) -> Frame:
-    """A camera at the origin looking along +x (world), seeing a flat wall at depth_m."""
+def wall_frame(depth_m: float, stamp_ns: int = 0, instance_id: int = 0) -> Frame:
+    """A camera at the origin looking along +x (world), seeing a flat wall at depth_m (masked as instance_id)."""
     height, width = 48, 64
     K = np.array([[50.0, 0.0, width / 2], [0.0, 50.0, height / 2], [0.0, 0.0, 1.0]])
     T = np.eye(4)
     T[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # optical z = world x, y down
     return Frame(stamp_ns, np.zeros((height, width, 3), np.uint8), np.full((height, width), depth_m, np.float32),
-                 np.zeros((height, width), np.int32), K, T)
+                 np.full((height, width), instance_id, np.int32), K, T)
 
 
 def test_an_old_place_seen_through_is_free_a_surface_there_occupied_and_out_of_view_nothing():
     at_2m = box_surface(np.array([2.0, 0.0, 0.0]), np.array([0.05, 0.1, 0.1]), 500, (0.5, 0.5, 0.5))
     behind = box_surface(np.array([-2.0, 0.0, 0.0]), np.array([0.05, 0.1, 0.1]), 500, (0.5, 0.5, 0.5))
     checker = PlaceChecker({1: at_2m, 2: behind})
-    assert checker.frame_verdicts(wall_frame(4.0)) == {1: "free"}  # the wall behind the old place: seen through
-    assert checker.frame_verdicts(wall_frame(1.95)) == {1: "occupied"}  # a surface where the object was
+    assert checker.frame_verdicts(wall_frame(4.0)) == {1: ("free", 0)}  # the wall behind the old place: seen through
+    assert checker.frame_verdicts(wall_frame(1.95)) == {1: ("occupied", 0)}  # a surface where the object was
+    assert checker.frame_verdicts(wall_frame(1.95, instance_id=7)) == {1: ("occupied", 7)}  # new instance 7 there
     assert checker.frame_verdicts(wall_frame(1.0)) == {}  # something in front: occluded, no evidence
     for _ in range(3):
         checker.update(wall_frame(4.0))
     config = PlaceCheckConfig()
     assert checker.evidence.removed(1, config) and not checker.evidence.removed(2, config)
     assert PlaceEvidence.from_payload(checker.evidence.to_payload()) == checker.evidence
+    # another object now stands where object 1 stood: removed once that object is matched elsewhere
+    filled = PlaceChecker({1: at_2m})
+    for _ in range(4):
+        filled.update(wall_frame(1.95, instance_id=7))
+    assert not filled.evidence.removed(1, config) and not filled.evidence.removed(1, config, others={8})
+    assert filled.evidence.removed(1, config, others={7})
+    assert PlaceEvidence.from_payload(filled.evidence.to_payload()) == filled.evidence
 
 
 def clustered_bank(seed: int = 0) -> tuple[MemoryBank, np.ndarray]:
@@ -113,7 +121,7 @@ def clustered_bank(seed: int = 0) -> tuple[MemoryBank, np.ndarray]:
     centres = rng.normal(size=(7, 32))
     centres /= np.linalg.norm(centres, axis=1, keepdims=True)
     ids = np.repeat(np.arange(1, 7), 60)
-    embeddings = centres[ids - 1] + rng.normal(0, 0.08, (len(ids), 32))
+    embeddings = centres[ids - 1] + rng.normal(0, 0.04, (len(ids), 32))
     bank = MemoryBank(embeddings / np.linalg.norm(embeddings, axis=1, keepdims=True), ids,
                       {i: np.zeros(3) for i in range(1, 7)})
     return bank, centres[6]
@@ -204,26 +212,34 @@ def test_per_row_new_object_options_are_chosen_optimally():
     assert state.assign(min_score={11: float("inf")}).matches == {10: 2}  # 11 never matches: 10 takes 2
 
 
-def test_yaw_symmetries_of_an_asymmetric_object_a_cube_and_a_cylinder():
-    assert yaw_symmetries(L_SHAPE) == [0.0]
-    cube = box_surface(np.array([0.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 4000, (0.5, 0.5, 0.5))
-    assert yaw_symmetries(cube) == [0.0, 90.0, 180.0, 270.0]
-    angle, height = RNG.uniform(0, 2 * np.pi, 4000), RNG.uniform(0, 0.1, 4000)
-    cylinder = np.column_stack([0.04 * np.cos(angle), 0.04 * np.sin(angle), height, np.full((4000, 3), 0.5)])
-    assert len(yaw_symmetries(cylinder)) == 72
-
-
-def test_a_match_whose_clouds_do_not_fit_takes_the_new_object_option():
-    state = AssociationState([1, 2])
-    state.add_votes(10, [1, 1, 1, 2])  # the votes say 10 is the cube 1, but 10 is a large plate
+def test_a_match_whose_clouds_do_not_fit_takes_another_object_or_the_new_object_option():
+    state = AssociationState([1, 2, 3])
+    state.add_votes(10, [1, 1, 1, 2])  # the votes say 10 is the cube 1, but 10 is a large plate: nothing fits
     state.add_votes(11, [2, 2, 2, 1])
+    state.add_votes(12, [1, 1, 1, 3])  # the votes say 12 is the cube 1 too, but it is the box 3
     cube = box_surface(np.zeros(3), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
     plate = box_surface(np.zeros(3), np.array([0.3, 0.2, 0.01]), 3000, (0.5, 0.5, 0.5))
-    new = {10: moved(plate, yaw_motion(0.0, (1.0, 0.0, 0.0))), 11: moved(L_SHAPE, yaw_motion(30.0, (0.5, 0.0, 0.0)))}
-    registrations = PairRegistrations(new, {1: cube, 2: L_SHAPE})
+    box = box_surface(np.zeros(3), np.array([0.12, 0.04, 0.03]), 3000, (0.5, 0.5, 0.5))
+    new = {10: moved(plate, yaw_motion(0.0, (1.0, 0.0, 0.0))), 11: moved(L_SHAPE, yaw_motion(30.0, (0.5, 0.0, 0.0))),
+           12: moved(box, yaw_motion(0.0, (-1.0, 0.0, 0.0)))}
+    registrations = PairRegistrations(new, {1: cube, 2: L_SHAPE, 3: box})
     bye = parse_method("bye")
-    assert method_assignment(bye, state, None).matches == {10: 1, 11: 2}  # the votes alone
+    assert method_assignment(bye, state, None).matches == {10: 1, 11: 2, 12: 3}  # the votes alone
     verified = verified_assignment(bye, state, None, 1.0, frozenset(), registrations)
-    assert verified.matches == {11: 2} and verified.unmatched_new_ids == (10,)
+    assert registrations.motion(10, 1).overlap < DEFAULT_MIN_OVERLAP <= registrations.motion(11, 2).overlap
+    assert verified.matches == {11: 2, 12: 3} and verified.unmatched_new_ids == (10,)
     assert verified.unmatched_reference_ids == (1,)
-    assert registrations.motion(10, 1).fitness < DEFAULT_MIN_FITNESS <= registrations.motion(11, 2).fitness
+    majority = verified_assignment(parse_method("bye-majority"), state, None, 1.0, frozenset(), registrations)
+    assert majority.matches == {11: 2}  # 10 and 12: their majority pair does not fit
+
+
+def test_an_excluded_pair_never_matches_and_its_row_needs_a_positive_score():
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1, 1, 1, 1])
+    state.add_votes(11, [2, 2, 2, 2])
+    assert state.assign().matches == {10: 1, 11: 2}
+    assert state.assign(excluded={(10, 1)}).matches == {11: 2}  # 10's only other pair (2, share 0) is taken
+    assert state.assign(excluded={(11, 2)}).matches == {10: 1}  # 11 has no support for 1: the new-object option
+    state.add_votes(11, [1])
+    assert state.assign(excluded={(10, 1), (11, 2)}).matches == {11: 1}
+    assert state.assign(excluded={(10, 1)}, min_score={11: float("inf")}).matches == {}

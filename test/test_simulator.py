@@ -13,7 +13,17 @@ from scipy import ndimage
 from byenc_ros.bag_io import TrialReader
 from byenc_ros.cli.simulate import main as simulate_main
 from byenc_ros.evaluation import GT_FORMAT
-from byenc_ros.sim.scene import PALETTE, RANDOM_URDF_COUNT, generate_scene, random_urdf_asset, world_vertices
+from byenc_ros.sim.scene import (
+    PALETTE,
+    RANDOM_URDF_COUNT,
+    DetailPart,
+    SceneObject,
+    generate_scene,
+    named_assets,
+    place_mesh,
+    random_urdf_asset,
+    world_vertices,
+)
 from byenc_ros.sim.simulator import (
     MIN_SEEN_PIXELS,
     TRIALS,
@@ -68,13 +78,30 @@ def test_gt_json_format(gt: dict) -> None:
     assert gt["objects"], "no object seen in both trials"
     for obj in gt["objects"]:
         assert {"new_id", "reference_id", "category", "moved", "reference_position", "new_position", "tags",
-                "name"} <= set(obj)
+                "name", "symmetry_yaws_deg"} <= set(obj)
+        assert obj["symmetry_yaws_deg"][0] == 0.0 and all(0 < y < 360 for y in obj["symmetry_yaws_deg"][1:])
         assert all(isinstance(obj[key], int) and 1 <= obj[key] <= 65535 for key in ("new_id", "reference_id"))
         assert isinstance(obj["moved"], bool) and isinstance(obj["category"], str)
         assert all(len(obj[key]) == 3 and all(isinstance(v, float) for v in obj[key])
                    for key in ("reference_position", "new_position"))
         assert set(obj["tags"]) <= GT_TAGS
     assert all(isinstance(i, int) for i in gt["added"] + gt["removed"])
+
+
+def test_symmetry_of_real_meshes_from_their_surface() -> None:
+    """gt's symmetry_yaws_deg: the yaws that map an object's mesh (and its detail part) onto itself."""
+    assets = {asset.key: asset for asset in named_assets()}
+
+    def symmetry(key: str, detail: DetailPart | None = None) -> tuple[float, ...]:
+        asset = assets[key]
+        placement = place_mesh(asset, asset.size_range[1])
+        return SceneObject(key, asset, placement, (0.5, 0.5, 0.5), detail, ()).symmetry_yaws_deg
+
+    assert symmetry("mug") == (0.0,)  # the handle
+    assert symmetry("duck") == (0.0,)
+    assert symmetry("jenga") == (0.0, 180.0)  # a long block
+    assert symmetry("soccerball") == tuple(float(y) for y in range(0, 360, 5))  # any turn (texture not counted)
+    assert symmetry("jenga", DetailPart((0.01, 0.01, 0.01), (0.05, 0.0, 0.02), (1.0, 0.0, 0.0))) == (0.0,)
 
 
 def test_instance_ids_never_coincide_across_trials(gt: dict, bag_ids: dict[str, dict[int, int]]) -> None:

@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                 if gt and method in args.methods:
                     name = method if model_free else f"{label} {method}"
                     reports.append(success(gt, assignment, name))
-                    open_world.append(open_world_scores(gt, assignment, changes, name, model.reference_clouds))
+                    open_world.append(open_world_scores(gt, assignment, changes, name))
                     if model_free:
                         reported_model_free.add(method)
             print(f"{label}: {len(trial.state.new_ids)} new instances from {trial.frames} frames "

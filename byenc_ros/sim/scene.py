@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pybullet_data
+from scipy.spatial import cKDTree
 
 from byenc_ros.conversions import quaternion_to_rotation
 
@@ -37,6 +38,8 @@ PALETTE: dict[str, tuple[float, float, float]] = {
 }
 PALETTE_WEIGHTS = np.array([0.2, 0.15, 0.15, 0.1, 0.15, 0.12, 0.13])
 HALF_PI = math.pi / 2
+SYMMETRY_STEP_DEG = 5.0
+SYMMETRY_SAMPLES = 20000  # surface points of the symmetry test
 
 
 @dataclass(frozen=True)
@@ -85,19 +88,40 @@ def random_urdf_asset(index: int) -> Asset:
 
 
 @functools.lru_cache(maxsize=64)
-def mesh_vertices(mesh: str) -> np.ndarray:
-    """(N, 3) float64 vertices of an OBJ file that faces reference (unused vertices dropped)."""
+def read_mesh(mesh: str) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) float64 vertices and (M, 3) triangle indices of an OBJ file (polygons fanned into triangles;
+    vertices that no face references dropped)."""
     vertices: list[list[float]] = []
-    used: set[int] = set()
+    faces: list[list[int]] = []
     with open(DATA_DIR / mesh, encoding="utf-8", errors="replace") as handle:
         for line in handle:
             if line.startswith("v "):
                 vertices.append([float(value) for value in line.split()[1:4]])
             elif line.startswith("f "):
-                for token in line.split()[1:]:
-                    index = int(token.split("/")[0])
-                    used.add(index - 1 if index > 0 else len(vertices) + index)
-    return np.asarray(vertices, np.float64)[sorted(used)]
+                corners = [int(token.split("/")[0]) for token in line.split()[1:]]
+                corners = [c - 1 if c > 0 else len(vertices) + c for c in corners]
+                faces.extend([corners[0], corners[i], corners[i + 1]] for i in range(1, len(corners) - 1))
+    used, triangles = np.unique(np.asarray(faces, np.int64), return_inverse=True)
+    return np.asarray(vertices, np.float64)[used], triangles.reshape(-1, 3)
+
+
+def mesh_vertices(mesh: str) -> np.ndarray:
+    """(N, 3) float64 vertices of an OBJ file that faces reference."""
+    return read_mesh(mesh)[0]
+
+
+def mesh_area(placement: MeshPlacement) -> float:
+    a, b, c = (placement.vertices[placement.triangles[:, i]] for i in range(3))
+    return float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum() / 2)
+
+
+def surface_samples(vertices: np.ndarray, triangles: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """(count, 3) points drawn uniformly over the area of a triangle mesh."""
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
+    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    chosen = rng.choice(len(triangles), size=count, p=area / area.sum())
+    r1, r2 = np.sqrt(rng.random((count, 1))), rng.random((count, 1))
+    return (1 - r1) * a[chosen] + r1 * (1 - r2) * b[chosen] + r1 * r2 * c[chosen]
 
 
 def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -123,11 +147,13 @@ class MeshPlacement:
     visual_position: tuple[float, float, float]
     visual_orientation: tuple[float, float, float, float]
     vertices: np.ndarray = field(repr=False)  # (N, 3) body-frame vertices
+    triangles: np.ndarray = field(repr=False)  # (M, 3) indices into vertices
 
 
 def place_mesh(asset: Asset, longest_side: float) -> MeshPlacement:
     """Scale the asset's mesh to `longest_side`, stand it upright, centre it on its footprint."""
-    raw = mesh_vertices(asset.mesh) * np.asarray(asset.aspect)
+    raw, triangles = read_mesh(asset.mesh)
+    raw = raw * np.asarray(asset.aspect)
     q = quaternion_from_rpy(*asset.upright_rpy)
     upright = raw @ quaternion_to_rotation(*q).T
     scale = longest_side / float(np.max(upright.max(axis=0) - upright.min(axis=0)))
@@ -136,7 +162,7 @@ def place_mesh(asset: Asset, longest_side: float) -> MeshPlacement:
     offset = np.array([-(lo[0] + hi[0]) / 2, -(lo[1] + hi[1]) / 2, -lo[2]])
     mesh_scale = tuple(float(v) for v in np.asarray(asset.aspect) * scale)
     return MeshPlacement(asset.mesh, mesh_scale, tuple(float(v) for v in offset), tuple(float(v) for v in q),
-                         upright + offset)
+                         upright + offset, triangles)
 
 
 @dataclass(frozen=True)
@@ -150,6 +176,15 @@ class DetailPart:
     def vertices(self) -> np.ndarray:
         corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
         return corners * np.asarray(self.half_extents) + np.asarray(self.centre)
+
+    def surface_samples(self, count: int, rng: np.random.Generator) -> np.ndarray:
+        """(count, 3) points drawn uniformly over the box's faces."""
+        half = np.asarray(self.half_extents)
+        face_areas = np.array([half[1] * half[2], half[0] * half[2], half[0] * half[1]])
+        axes = rng.choice(3, size=count, p=face_areas / face_areas.sum())
+        points = rng.uniform(-1.0, 1.0, (count, 3))
+        points[np.arange(count), axes] = rng.choice([-1.0, 1.0], size=count)
+        return points * half + np.asarray(self.centre)
 
 
 @dataclass(frozen=True)
@@ -169,6 +204,32 @@ class SceneObject:
         if self.detail is None:
             return self.placement.vertices
         return np.vstack([self.placement.vertices, self.detail.vertices()])
+
+    @functools.cached_property
+    def symmetry_yaws_deg(self) -> tuple[float, ...]:
+        """Yaws about the body z axis that map the object's surface, detail part included, onto itself: (0,) for
+        an asymmetric object, (0, 180) for a box, every 5 degrees for a body of revolution (one that fits every
+        30 degrees). A yaw fits when the 99th percentile of the distances from turned surface samples to the
+        surface is within twice that of unturned ones (the sampling's own noise). Only multiples of 30 and 45
+        degrees are tried: a small turn moves a small object's points less than the noise. Textures are not
+        counted (they are finer than what a 1 cm cloud resolves)."""
+        rng = np.random.default_rng(0)
+
+        def samples(count: int) -> np.ndarray:
+            points = surface_samples(self.placement.vertices, self.placement.triangles, count, rng)
+            if self.detail is None:
+                return points
+            detail_area = 8 * np.prod(self.detail.half_extents) * np.sum(1 / np.asarray(self.detail.half_extents))
+            detail_count = max(10, int(count * detail_area / mesh_area(self.placement)))
+            return np.vstack([points, self.detail.surface_samples(detail_count, rng)])
+
+        tree, probes = cKDTree(samples(SYMMETRY_SAMPLES)), samples(SYMMETRY_SAMPLES // 10)
+        noise = np.quantile(tree.query(probes)[0], 0.99)
+        fitting = [float(yaw) for yaw in sorted({*range(30, 360, 30), *range(45, 360, 45)})
+                   if np.quantile(tree.query(probes @ yaw_rotation(math.radians(yaw)).T)[0], 0.99) <= 2.0 * noise]
+        if all(yaw in fitting for yaw in range(30, 360, 30)):
+            return tuple(float(yaw) for yaw in np.arange(0.0, 360.0, SYMMETRY_STEP_DEG))
+        return (0.0, *fitting)
 
     @property
     def radius(self) -> float:

@@ -425,6 +425,7 @@ class SceneSimulator:
                 "new_position": [round(float(v), 5) for v in positions["new"]],
                 "motion": body_motion(self.scene.poses["reference"][index], self.scene.poses["new"][index]),
                 "name": obj.name,
+                "symmetry_yaws_deg": list(obj.symmetry_yaws_deg),
                 "tags": sorted({*obj.tags, *(("occluded",) if index in occluded else ())}),
             })
         both = seen["reference"] & seen["new"]
