@@ -1,16 +1,19 @@
 """Rigid motion of one object between the trials: its reference instance cloud registered onto its new one.
 
 Objects are moved upright (world z up) with any yaw, and each trial sees them from its own trajectory, so
-both clouds are partial. Coarse: align the centroids and try `yaw_steps` yaws about world z; fine: open3d
+both clouds are partial. Coarse: align the centroids and try `yaw_steps` yaws about world z; fine:
 point-to-plane ICP from each of the best few yaws (a fit that runs off keeps its coarse start), and the chosen
-fit polished by ICP at half the voxel and distance (kept when no worse). Fitness is
-measured from the new cloud (the share of its points with a reference point within `max_distance_m`), so a
-partial new view of a complete reference is not penalised. Each fit scores its fitness, less its inlier rmse
-as a share of `max_distance_m`, less `colour_weight` times the mean colour difference of matched points
-(colours divided by each cloud's mean, so exposure changes cancel): a box whose shape fits four yaws but whose
-faces differ in colour fits one. A truly symmetric object still fits several yaws equally well: of the fits
-within `tie_score` of the best, the smallest rotation is kept (an unmoved cylinder reports no rotation, not
-an arbitrary one).
+fit polished by ICP at half the voxel and distance (kept when no worse). The ICP is constrained to a yaw and a
+shift (4 DoF, `upright`, the default): on partial 1 cm clouds a free 6-DoF fit tilts the object by a few
+degrees and turns it by more (dev scenes 5102-5106 / 5201-5205: median rotation error 5.6 deg with 6 DoF, 3.2
+with 4). Fitness is measured from the new cloud (the share of its points with a reference point within
+`max_distance_m`), so a partial new view of a complete reference is not penalised; `reverse_fitness` is the
+same share of the reference's points, for telling a small object from part of a larger one. Each fit scores
+its fitness, less its inlier rmse as a share of `max_distance_m`, less `colour_weight` times the mean colour
+difference of matched points (colours divided by each cloud's mean, so exposure changes cancel): a box whose
+shape fits four yaws but whose faces differ in colour fits one. A truly symmetric object still fits several
+yaws equally well: of the fits within `tie_score` of the best, the smallest rotation is kept (an unmoved
+cylinder reports no rotation, not an arbitrary one).
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 
 from byenc_ros.conversions import rotation_to_quaternion
 
@@ -83,11 +87,51 @@ def _colours(cloud: np.ndarray, points: np.ndarray) -> np.ndarray:
     return rgb[rows] / np.maximum(rgb.mean(axis=0), 1e-3)
 
 
+def _upright_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, start: np.ndarray,
+                 max_distance_m: float, iterations: int) -> np.ndarray:
+    """Point-to-plane ICP whose motion is a yaw about world z plus a translation (4 DoF): each step solves the
+    linearised point-to-plane least squares for the turn about the matched points' centroid and the shift."""
+    points, target_points = np.asarray(source.points), np.asarray(target.points)
+    normals = np.asarray(target.normals)
+    tree = cKDTree(target_points)
+    T = start.copy()
+    for _ in range(iterations):
+        moved = points @ T[:3, :3].T + T[:3, 3]
+        distances, rows = tree.query(moved, distance_upper_bound=max_distance_m)
+        matched = np.isfinite(distances)
+        if matched.sum() < 4:
+            break
+        p, q, n = moved[matched], target_points[rows[matched]], normals[rows[matched]]
+        centre = p.mean(axis=0)
+        d = p - centre
+        A = np.column_stack([n[:, 1] * d[:, 0] - n[:, 0] * d[:, 1], n])
+        b = -np.einsum("ij,ij->i", p - q, n)
+        yaw, *shift = np.linalg.solve(A.T @ A + 1e-9 * np.eye(4), A.T @ b)
+        step = _yaw_about(centre, float(yaw))
+        step[:3, 3] += shift
+        T = step @ T
+        if abs(yaw) < 1e-6 and np.linalg.norm(shift) < 1e-7:
+            break
+    return T
+
+
+def _icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, start: np.ndarray, max_distance_m: float,
+         iterations: int, upright: bool) -> np.ndarray:
+    """new -> reference transform from point-to-plane ICP (target normals needed): 4 DoF when upright, else 6."""
+    if upright:
+        return _upright_icp(source, target, start, max_distance_m, iterations)
+    return o3d.pipelines.registration.registration_icp(
+        source, target, max_distance_m, start, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
+        o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)).transformation
+
+
 def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = 0.02,
              yaw_steps: int = 36, refine: int = 6, tie_score: float = 0.02, colour_weight: float = 0.5,
-             iterations: int = 50) -> RigidMotion:
+             iterations: int = 50, upright: bool = True) -> RigidMotion:
     """Motion of an object from its reference cloud to its new cloud ((N, 3) world XYZ or (N, 6) XYZ + RGB in
-    [0, 1]; with colours, a fit whose matched points also agree in colour wins among geometric near-ties)."""
+    [0, 1]; with colours, a fit whose matched points also agree in colour wins among geometric near-ties).
+    upright: the object stands on a support in both trials (world z up), so the motion is a yaw and a shift
+    (4-DoF ICP); False: any rotation (6-DoF ICP)."""
     if len(reference) < 3 or len(new) < 3:
         raise ValueError(f"registration needs >= 3 points per cloud, got {len(reference)} and {len(new)}")
     source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
@@ -119,22 +163,18 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
     shift[:3, 3] = target_centre - source_centre
     coarse = [shift @ _yaw_about(source_centre, 2.0 * math.pi * k / yaw_steps) for k in range(yaw_steps)]
     ranked = sorted(coarse, key=coarse_score, reverse=True)[:refine]
-    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)
     extent = float(np.linalg.norm(np.ptp(np.asarray(source.points), axis=0)))
     fits = []
     for start in ranked:
-        result = o3d.pipelines.registration.registration_icp(
-            source, target, max_distance_m, start, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-            criteria)
-        T = result.transformation
+        T = _icp(source, target, start, max_distance_m, iterations, upright)
         if np.linalg.norm(T[:3, :3] @ source_centre + T[:3, 3] - target_centre) > max(extent, max_distance_m):
             T = start  # ICP ran off (too few points to constrain it): keep the coarse fit
-            result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
+        result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
         score = float(result.fitness) - result.inlier_rmse / max_distance_m - colour_weight * colour_error(T)
         fits.append((score, T))
     best = max(score for score, _ in fits)
     chosen = min((T for score, T in fits if score >= best - tie_score), key=lambda T: _rotation_deg(T[:3, :3]))
-    T = _refined(new, reference, chosen, voxel_size_m / 2.0, max_distance_m / 2.0, criteria)
+    T = _refined(new, reference, chosen, voxel_size_m / 2.0, max_distance_m / 2.0, iterations, upright)
     forward = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
     reverse = o3d.pipelines.registration.evaluate_registration(target, source, max_distance_m, np.linalg.inv(T))
     return RigidMotion(np.linalg.inv(T), float(forward.fitness), float(forward.inlier_rmse), float(reverse.fitness))
@@ -145,13 +185,12 @@ def _rotation_deg(R: np.ndarray) -> float:
 
 
 def _refined(new: np.ndarray, reference: np.ndarray, start: np.ndarray, voxel_size_m: float, max_distance_m: float,
-             criteria: o3d.pipelines.registration.ICPConvergenceCriteria) -> np.ndarray:
+             iterations: int, upright: bool) -> np.ndarray:
     """A new -> reference transform polished by point-to-plane ICP at a finer scale (kept when no worse)."""
     source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
     for cloud in (source, target):
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
     before = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, start)
-    result = o3d.pipelines.registration.registration_icp(
-        source, target, max_distance_m, start, o3d.pipelines.registration.TransformationEstimationPointToPlane(),
-        criteria)
-    return start if result.fitness < before.fitness else result.transformation
+    T = _icp(source, target, start, max_distance_m, iterations, upright)
+    after = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
+    return start if after.fitness < before.fitness else T

@@ -69,6 +69,25 @@ def test_registration_recovers_a_known_rigid_motion_from_a_partial_view(yaw_deg:
     assert error < 3.0
 
 
+def test_an_upright_fit_turns_only_about_z_and_the_free_fit_recovers_a_tilt():
+    tilt = np.eye(4)
+    c, s = math.cos(math.radians(12.0)), math.sin(math.radians(12.0))
+    tilt[:3, :3] = [[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]]  # 12 degrees about world x
+    centre = L_SHAPE[:, :3].mean(axis=0)
+    about_centre = np.eye(4)
+    about_centre[:3, 3] = centre
+    truth = yaw_motion(40.0, (0.3, 0.2, 0.0)) @ about_centre @ tilt @ np.linalg.inv(about_centre)
+    toppled = moved(L_SHAPE, truth)
+
+    def error_deg(motion) -> float:
+        cosine = (np.trace(motion.transform[:3, :3].T @ truth[:3, :3]) - 1) / 2
+        return math.degrees(math.acos(np.clip(cosine, -1, 1)))
+
+    upright = register(L_SHAPE, toppled)
+    assert abs(upright.transform[2, 2] - 1.0) < 1e-9  # no tilt: a yaw and a shift only
+    assert error_deg(register(L_SHAPE, toppled, upright=False)) < 3.0 < error_deg(upright)
+
+
 def test_a_symmetric_object_that_only_moved_reports_no_rotation_and_colour_breaks_the_symmetry():
     cube = box_surface(np.array([0.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 4000, (0.5, 0.5, 0.5))
     resampled = box_surface(np.array([0.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 4000, (0.5, 0.5, 0.5))
