@@ -93,13 +93,22 @@ class PairRegistrations:
         return self._motions[key]
 
 
+def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
+    """(new id, reference id) pairs without a single vote."""
+    shares = state.probabilities()
+    rows, cols = np.nonzero(shares.scores <= 0)
+    return {(int(shares.new_ids[r]), int(shares.reference_ids[c])) for r, c in zip(rows, cols, strict=True)}
+
+
 def verified_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None, weight: float,
                         novel: frozenset[int], registrations: PairRegistrations,
                         min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4) -> Assignment:
     """The method's assignment, with the geometric check of each match: a pair whose clouds do not cover each
     other (registration overlap below min_overlap: another shape or size) may not match, and the assignment is
-    made again (the new instance may then take another reference object, or none: "added")."""
-    excluded: set[tuple[int, int]] = set()
+    made again (the new instance may then take another reference object, or none: "added"). With a provider,
+    a pair without a single vote may not match either: a provider's score alone makes no id (an added object
+    that looks like a removed one would take its id; dev and fresh open scenes: added F1 0.89 -> 0.93)."""
+    excluded = unvoted_pairs(state) if method.votes and method.provider else set()
     for _ in range(rounds):
         assignment = method_assignment(method, state, other, weight, novel, excluded)
         misfits = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from byenc_ros.association import AssociationState
+from byenc_ros.association import AssociationState, ScoreMatrix
 from byenc_ros.bank import MemoryBank
 from byenc_ros.frames import Frame
 from byenc_ros.methods import method_assignment, parse_method
@@ -262,3 +262,15 @@ def test_an_excluded_pair_never_matches_and_its_row_needs_a_positive_score():
     state.add_votes(11, [1])
     assert state.assign(excluded={(10, 1), (11, 2)}).matches == {11: 1}
     assert state.assign(excluded={(10, 1)}, min_score={11: float("inf")}).matches == {}
+
+
+def test_with_a_provider_a_pair_without_votes_takes_no_id_in_the_open_world():
+    state = AssociationState([1, 2, 3])
+    state.add_votes(10, [1, 1, 1])
+    state.add_votes(11, [2, 2, 2])
+    state.add_votes(12, [2])  # an added object: a few votes for 2, none for 3, which it looks like
+    appearance = ScoreMatrix(np.array([10, 11, 12]), np.array([1, 2, 3]),
+                             np.array([[0.9, 0.1, 0.1], [0.1, 0.9, 0.1], [0.1, 0.1, 0.9]]))
+    provider, no_clouds = parse_method("bye+appearance"), PairRegistrations({}, {})
+    assert method_assignment(provider, state, appearance).matches == {10: 1, 11: 2, 12: 3}
+    assert verified_assignment(provider, state, appearance, 1.0, frozenset(), no_clouds).matches == {10: 1, 11: 2}
