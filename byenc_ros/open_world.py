@@ -108,16 +108,19 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     made again (the new instance may then take another reference object, or none: "added"). With a provider,
     a pair without a single vote may not match either: a provider's score alone makes no id (an added object
     that looks like a removed one would take its id; dev and fresh open scenes: added F1 0.89 -> 0.93)."""
-    excluded = unvoted_pairs(state) if method.votes and method.provider else set()
+    unvoted = unvoted_pairs(state) if method.votes and method.provider else set()
+    misfits: set[tuple[int, int]] = set()
     for _ in range(rounds):
-        assignment = method_assignment(method, state, other, weight, novel, excluded)
-        misfits = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
-                   if (motion := registrations.motion(new_id, reference_id)) is not None
-                   and motion.overlap < min_overlap}
-        if not misfits:
+        assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits)
+        found = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
+                 if (motion := registrations.motion(new_id, reference_id)) is not None
+                 and motion.overlap < min_overlap}
+        if not found:
             return assignment
-        excluded |= misfits
-    return method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in excluded}, excluded)
+        misfits |= found
+    # still unsettled after `rounds`: every instance with a misfit takes the new-object option
+    return method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
+                             unvoted | misfits)
 
 
 def describe_changes(
