@@ -201,8 +201,8 @@ class AssociationState:
             combined += weight * other.aligned(new_ids, self._reference_ids)
         n_new, n_ref = combined.shape
         objective = combined.copy()
+        bound = float(np.abs(combined).sum()) + 1.0  # more than all real pairs together
         if excluded:
-            bound = float(np.abs(combined).sum()) + 1.0
             row_of = {int(n): row for row, n in enumerate(new_ids)}
             col_of = {int(r): col for col, r in enumerate(self._reference_ids)}
             pairs = [(row_of[n], col_of[r]) for n, r in excluded if n in row_of and r in col_of]
@@ -217,7 +217,6 @@ class AssociationState:
             # One "stay unmatched" column per row, worth just under its min score (a tie goes to the real pair);
             # "never matches" is worth more than all real pairs together, "no such option" less than none.
             if isinstance(min_score, Mapping):
-                bound = float(np.abs(combined).sum()) + 1.0
                 stay = np.full((n_new, n_new), -bound)
                 for row, new_id in enumerate(new_ids.tolist()):
                     if new_id in min_score:

@@ -105,23 +105,22 @@ def read_mesh(mesh: str) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(vertices, np.float64)[used], triangles.reshape(-1, 3)
 
 
-def mesh_vertices(mesh: str) -> np.ndarray:
-    """(N, 3) float64 vertices of an OBJ file that faces reference."""
-    return read_mesh(mesh)[0]
+def triangle_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[triangles[:, i]] for i in range(3))
+    return np.linalg.norm(np.cross(b - a, c - a), axis=1) / 2
 
 
 def mesh_area(placement: MeshPlacement) -> float:
-    a, b, c = (placement.vertices[placement.triangles[:, i]] for i in range(3))
-    return float(np.linalg.norm(np.cross(b - a, c - a), axis=1).sum() / 2)
+    return float(triangle_areas(placement.vertices, placement.triangles).sum())
 
 
 def surface_samples(vertices: np.ndarray, triangles: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
     """(count, 3) points drawn uniformly over the area of a triangle mesh."""
-    a, b, c = (vertices[triangles[:, i]] for i in range(3))
-    area = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    area = triangle_areas(vertices, triangles)
     chosen = rng.choice(len(triangles), size=count, p=area / area.sum())
+    a, b, c = (vertices[triangles[chosen, i]] for i in range(3))
     r1, r2 = np.sqrt(rng.random((count, 1))), rng.random((count, 1))
-    return (1 - r1) * a[chosen] + r1 * (1 - r2) * b[chosen] + r1 * r2 * c[chosen]
+    return (1 - r1) * a + r1 * (1 - r2) * b + r1 * r2 * c
 
 
 def quaternion_from_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
