@@ -14,7 +14,7 @@ One function, `describe_changes`, makes the report for `evaluate` and the associ
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -28,6 +28,9 @@ DEFAULT_MOVED_THRESHOLD_M = 0.10
 # a match whose clouds cover each other less than this is another object (dev scenes 5102-5106, 5201-5205: true
 # pairs 0.90-1.00; added objects matched to removed ones 0.05-0.87)
 DEFAULT_MIN_OVERLAP = 0.88
+# a new instance whose cloud fits a reference object's where that object stood (registered motion at most this)
+# is that object (dev scenes: unmoved objects' motion <= 1.3 cm, moved objects' >= 28 cm)
+IN_PLACE_MAX_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -100,6 +103,42 @@ def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
     return {(int(shares.new_ids[r]), int(shares.reference_ids[c])) for r, c in zip(rows, cols, strict=True)}
 
 
+def in_place_matches(state: AssociationState, registrations: PairRegistrations,
+                     min_overlap: float = DEFAULT_MIN_OVERLAP) -> dict[int, int]:
+    """New instances found standing where a reference object stood, their clouds fitting (overlap >= min_overlap,
+    registered motion <= IN_PLACE_MAX_M): new id -> reference id. A reference object fitted in place by two new
+    instances, or a new instance fitting two, keeps the better overlap."""
+    centres = {r: c[:, :3].mean(axis=0) for r, c in registrations.reference_clouds.items()}
+    fits = []
+    for new_id in state.new_ids:
+        cloud = registrations.new_clouds.get(new_id)
+        if cloud is None:
+            continue
+        centre = cloud[:, :3].mean(axis=0)
+        for reference_id, reference_centre in centres.items():
+            if np.linalg.norm(centre - reference_centre) > 4.0 * IN_PLACE_MAX_M:  # partial views shift centroids
+                continue
+            motion = registrations.motion(new_id, reference_id)
+            if (motion is not None and motion.overlap >= min_overlap
+                    and motion.moved_distance(reference_centre) <= IN_PLACE_MAX_M):
+                fits.append((motion.overlap, new_id, reference_id))
+    matches: dict[int, int] = {}
+    for _, new_id, reference_id in sorted(fits, reverse=True):
+        if new_id not in matches and reference_id not in matches.values():
+            matches[new_id] = reference_id
+    return matches
+
+
+def _with_matches(assignment: Assignment, matches: Mapping[int, int]) -> Assignment:
+    """The assignment with some pairs set (their new and reference ids taken by nobody else)."""
+    matches = {n: r for n, r in matches.items() if n in assignment.new_ids}
+    kept = {n: r for n, r in assignment.matches.items() if n not in matches and r not in set(matches.values())}
+    merged = {**kept, **matches}
+    return replace(assignment, matches=merged,
+                   unmatched_new_ids=tuple(n for n in assignment.new_ids if n not in merged),
+                   unmatched_reference_ids=tuple(r for r in assignment.reference_ids if r not in set(merged.values())))
+
+
 def verified_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None, weight: float,
                         novel: frozenset[int], registrations: PairRegistrations,
                         min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4) -> Assignment:
@@ -107,20 +146,27 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     other (registration overlap below min_overlap: another shape or size) may not match, and the assignment is
     made again (the new instance may then take another reference object, or none: "added"). With a provider,
     a pair without a single vote may not match either: a provider's score alone makes no id (an added object
-    that looks like a removed one would take its id; dev and fresh open scenes: added F1 0.89 -> 0.93)."""
-    unvoted = unvoted_pairs(state) if method.votes and method.provider else set()
+    that looks like a removed one would take its id; dev and fresh open scenes: added F1 0.89 -> 0.93).
+    An object found in its old place (`in_place_matches`) keeps its id whatever the votes say: a look-alike
+    elsewhere can take most of its votes (fresh scene 5401: two unmoved look-alikes swapped by the Hungarian)."""
+    in_place = in_place_matches(state, registrations, min_overlap)
+    taken = set(in_place.values())
+    pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
+              if (n in in_place or r in taken) and in_place.get(n) != r}
+    novel = novel - set(in_place)
+    unvoted = unvoted_pairs(state) - set(in_place.items()) if method.votes and method.provider else set()
     misfits: set[tuple[int, int]] = set()
     for _ in range(rounds):
-        assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits)
+        assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits | pinned)
         found = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
                  if (motion := registrations.motion(new_id, reference_id)) is not None
                  and motion.overlap < min_overlap}
         if not found:
-            return assignment
+            return _with_matches(assignment, in_place)
         misfits |= found
     # still unsettled after `rounds`: every instance with a misfit takes the new-object option
-    return method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
-                             unvoted | misfits)
+    return _with_matches(method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
+                                           unvoted | misfits | pinned), in_place)
 
 
 def describe_changes(

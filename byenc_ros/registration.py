@@ -1,19 +1,22 @@
 """Rigid motion of one object between the trials: its reference instance cloud registered onto its new one.
 
 Objects are moved upright (world z up) with any yaw, and each trial sees them from its own trajectory, so
-both clouds are partial. Coarse: align the centroids and try `yaw_steps` yaws about world z; fine:
-point-to-plane ICP from each of the best few yaws (a fit that runs off keeps its coarse start), and the chosen
-fit polished by ICP at half the voxel and distance (kept when no worse). The ICP is constrained to a yaw and a
-shift (4 DoF, `upright`, the default): on partial 1 cm clouds a free 6-DoF fit tilts the object by a few
-degrees and turns it by more (dev scenes 5102-5106 / 5201-5205: median rotation error 5.6 deg with 6 DoF, 3.2
-with 4). Fitness is measured from the new cloud (the share of its points with a reference point within
-`max_distance_m`), so a partial new view of a complete reference is not penalised; `reverse_fitness` is the
-same share of the reference's points, for telling a small object from part of a larger one. Each fit scores
-its fitness, less its inlier rmse as a share of `max_distance_m`, less `colour_weight` times the mean colour
-difference of matched points (colours divided by each cloud's mean, so exposure changes cancel): a box whose
-shape fits four yaws but whose faces differ in colour fits one. A truly symmetric object still fits several
-yaws equally well: of the fits within `tie_score` of the best, the smallest rotation is kept (an unmoved
-cylinder reports no rotation, not an arbitrary one).
+both clouds are partial. Fused clouds of far or small objects carry a halo of depth noise (sigma grows with
+depth squared) and mask-border points: for finding the motion, a point with fewer neighbours within 1.5 voxels
+than `density_share` of the cloud's median count is dropped (at least half the points stay: the surface is where
+the frames agree); fitness, reverse fitness and rmse of the found motion are measured on all points. Coarse:
+align the centroids and try `yaw_steps` yaws about world z; fine: point-to-plane ICP from each of the best few
+yaws (a fit that runs off keeps its coarse start), and the chosen fit polished by ICP at half the voxel and
+distance (kept when no worse). The ICP is constrained to a yaw and a shift (4 DoF, `upright`, the default): on
+partial 1 cm clouds a free 6-DoF fit tilts the object by a few degrees and turns it by more (dev scenes
+5102-5106 / 5201-5205: median rotation error 5.6 deg with 6 DoF, 3.2 with 4). Fitness is measured from the new
+cloud (the share of its points with a reference point within `max_distance_m`), so a partial new view of a
+complete reference is not penalised; `reverse_fitness` is the same share of the reference's points, for telling
+a small object from part of a larger one. Each fit scores its fitness, less its inlier rmse as a share of
+`max_distance_m`, less `colour_weight` times the mean colour difference of matched points (colours divided by
+each cloud's mean, so exposure changes cancel): a box whose shape fits four yaws but whose faces differ in
+colour fits one. A truly symmetric object still fits several yaws equally well: of the fits within `tie_score`
+of the best, the smallest rotation is kept (an unmoved cylinder reports no rotation, not an arbitrary one).
 """
 
 from __future__ import annotations
@@ -69,6 +72,12 @@ class RigidMotion:
 def _point_cloud(points: np.ndarray, voxel_size_m: float) -> o3d.geometry.PointCloud:
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points[:, :3], np.float64)))
     return cloud.voxel_down_sample(voxel_size_m) if voxel_size_m > 0 else cloud
+
+
+def denoised(cloud: np.ndarray, radius_m: float, density_share: float) -> np.ndarray:
+    """The rows of an (N, >=3) cloud with at least density_share of the median neighbour count within radius_m."""
+    counts = cKDTree(cloud[:, :3]).query_ball_point(cloud[:, :3], radius_m, return_length=True)
+    return cloud[counts >= density_share * np.median(counts)]
 
 
 def _yaw_about(centre: np.ndarray, yaw: float) -> np.ndarray:
@@ -127,13 +136,15 @@ def _icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, start
 
 def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = 0.02,
              yaw_steps: int = 36, refine: int = 6, tie_score: float = 0.02, colour_weight: float = 0.5,
-             iterations: int = 50, upright: bool = True) -> RigidMotion:
+             iterations: int = 50, upright: bool = True, density_share: float = 0.7) -> RigidMotion:
     """Motion of an object from its reference cloud to its new cloud ((N, 3) world XYZ or (N, 6) XYZ + RGB in
     [0, 1]; with colours, a fit whose matched points also agree in colour wins among geometric near-ties).
     upright: the object stands on a support in both trials (world z up), so the motion is a yaw and a shift
-    (4-DoF ICP); False: any rotation (6-DoF ICP)."""
+    (4-DoF ICP); False: any rotation (6-DoF ICP). density_share: see the module docstring (0 keeps every point)."""
     if len(reference) < 3 or len(new) < 3:
         raise ValueError(f"registration needs >= 3 points per cloud, got {len(reference)} and {len(new)}")
+    full_source, full_target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
+    reference, new = (denoised(cloud, 1.5 * voxel_size_m, density_share) for cloud in (reference, new))
     source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
     for cloud in (source, target):
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
@@ -175,8 +186,9 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
     best = max(score for score, _ in fits)
     chosen = min((T for score, T in fits if score >= best - tie_score), key=lambda T: _rotation_deg(T[:3, :3]))
     T = _refined(new, reference, chosen, voxel_size_m / 2.0, max_distance_m / 2.0, iterations, upright)
-    forward = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
-    reverse = o3d.pipelines.registration.evaluate_registration(target, source, max_distance_m, np.linalg.inv(T))
+    forward = o3d.pipelines.registration.evaluate_registration(full_source, full_target, max_distance_m, T)
+    reverse = o3d.pipelines.registration.evaluate_registration(full_target, full_source, max_distance_m,
+                                                               np.linalg.inv(T))
     return RigidMotion(np.linalg.inv(T), float(forward.fitness), float(forward.inlier_rmse), float(reverse.fitness))
 
 
