@@ -19,6 +19,7 @@ from byenc_ros.open_world import (
     DEFAULT_MIN_OVERLAP,
     PairRegistrations,
     describe_changes,
+    in_place_matches,
     novel_ids,
     verified_assignment,
 )
@@ -250,6 +251,22 @@ def test_a_match_whose_clouds_do_not_fit_takes_another_object_or_the_new_object_
     assert verified.unmatched_reference_ids == (1,)
     majority = verified_assignment(parse_method("bye-majority"), state, None, 1.0, frozenset(), registrations)
     assert majority.matches == {11: 2}  # 10 and 12: their majority pair does not fit
+
+
+def test_an_object_found_fitting_its_old_place_keeps_its_id_whatever_a_look_alike_took_of_its_votes():
+    a, b = L_SHAPE, moved(L_SHAPE, yaw_motion(0.0, (2.0, 0.0, 0.0)))  # two look-alikes, both stayed put
+    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    state = AssociationState([1, 2, 3])
+    state.add_votes(10, [1, 1, 1, 2, 2], [0.1] * 5)  # 10 is 1, in place
+    state.add_votes(11, [1] * 9 + [2], [0.1] * 10)  # 11 is 2, in place, but looks like 1 to the encoder
+    state.add_votes(12, [3, 3, 3], [0.1] * 3)  # 12 is a box where 3 stood: another shape, no anchor
+    reference = {1: a, 2: b, 3: L_SHAPE + [4, 0, 0, 0, 0, 0]}
+    registrations = PairRegistrations({10: a[::2], 11: b[1::2], 12: cube}, reference)
+    assert in_place_matches(state, registrations) == {10: 1, 11: 2}
+    bye, majority = parse_method("bye"), parse_method("bye-majority")
+    assert method_assignment(bye, state, None).matches == {10: 2, 11: 1, 12: 3}  # the votes alone swap them
+    for method in (bye, majority):
+        assert verified_assignment(method, state, None, 1.0, frozenset(), registrations).matches == {10: 1, 11: 2}
 
 
 def test_an_excluded_pair_never_matches_and_its_row_needs_a_positive_score():
