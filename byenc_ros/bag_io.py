@@ -1,8 +1,9 @@
-"""Trial bags: read the five contract topics into Frames, write Frames as a contract bag.
+"""Trial bags: read a trial's topics into Frames, write Frames as a trial bag.
 
 A trial is a rosbag2 directory (metadata.yaml + .mcap files) or a bare .mcap file. Messages are
 read with the official mcap reader and deserialised with the rosbags Jazzy typestore; bags are
-written with rosbags (MCAP storage, bag format 9).
+written with rosbags (MCAP storage, bag format 9). Images may be raw or compressed (each topic's type in
+the bag decides), camera poses PoseStamped, /tf or odometry (byenc_ros.frame_assembly).
 """
 
 from __future__ import annotations
@@ -10,54 +11,72 @@ from __future__ import annotations
 import logging
 from collections import Counter
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 from mcap.reader import make_reader
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys import Stores, get_typestore
 
+from byenc_ros.compressed import (
+    compressed_colour_data,
+    compressed_depth_data,
+    compressed_image_message_fields,
+    compressed_instances_data,
+)
 from byenc_ros.conversions import (
     ConversionError,
     MessageFields,
-    frame_from_messages,
     frame_message_fields,
-    stamp_to_ns,
+    odometry_message_fields,
+    pose_values_to_matrix,
+    tf_message_fields,
+)
+from byenc_ros.frame_assembly import (
+    COMPRESSED_TYPE,
+    IMAGE_TYPE,
+    MESSAGE_TYPES,
+    POSE_SOURCES,
+    TRANSFORM_KEYS,
+    AssemblyResult,
+    FrameAssembler,
+    PoseSourceConfig,
 )
 from byenc_ros.frames import Frame
-from byenc_ros.sync import FRAME_KEYS, FrameSynchronizer
+from byenc_ros.sync import FRAME_KEYS
+from byenc_ros.transforms import interpolate
 
 LOGGER = logging.getLogger("byenc_ros.bag_io")
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 WORLD_FRAME = "map"
 CAMERA_FRAME = "camera_color_optical_frame"
+BASE_FRAME = "base_link"
+# where written tf / odometry bags carry the camera on base_link: 10 cm ahead, 5 cm up, optical axes (z forward)
+CAMERA_IN_BASE = (0.1, 0.0, 0.05, -0.5, 0.5, -0.5, 0.5)
+TRANSFORM_LEAD_NS = 23_000_000  # written transforms are stamped this long before each image (not with it)
 
 
 @dataclass(frozen=True)
 class TrialTopics:
-    """Topic names of the trial contract (defaults as fixed by the contract)."""
+    """Topic names of a trial (defaults as fixed by the contract); tf, tf_static and odometry are read only with
+    those pose sources."""
 
     color: str = "/camera/color/image_raw"
     depth: str = "/camera/depth/image_raw"
     instances: str = "/camera/instances/image_raw"
     camera_info: str = "/camera/color/camera_info"
     pose: str = "/camera/pose"
+    tf: str = "/tf"
+    tf_static: str = "/tf_static"
+    odometry: str = "/odom"
 
-    def by_key(self) -> dict[str, str]:
-        """Synchroniser key -> topic name."""
-        return {key: getattr(self, key) for key in FRAME_KEYS}
-
-
-TOPIC_TYPES = {
-    "color": "sensor_msgs/msg/Image",
-    "depth": "sensor_msgs/msg/Image",
-    "instances": "sensor_msgs/msg/Image",
-    "camera_info": "sensor_msgs/msg/CameraInfo",
-    "pose": "geometry_msgs/msg/PoseStamped",
-}
+    def by_key(self, keys: Iterable[str] = FRAME_KEYS + TRANSFORM_KEYS) -> dict[str, str]:
+        """Stream key -> topic name."""
+        return {key: getattr(self, key) for key in keys}
 
 
 class BagError(RuntimeError):
@@ -137,38 +156,54 @@ class ReadStats:
 class TrialReader:
     """Iterates the usable Frames of a trial bag; unusable frames are warned about once and counted."""
 
-    def __init__(self, path: Path, topics: TrialTopics = TrialTopics(), slop_s: float = 0.02):
+    def __init__(self, path: Path, topics: TrialTopics = TrialTopics(), slop_s: float = 0.02,
+                 poses: PoseSourceConfig = PoseSourceConfig()):
         self.path = Path(path)
         self.topics = topics
         self.slop_ns = int(round(slop_s * 1e9))
+        self.poses = poses
         self.stats = ReadStats()
 
-    def __iter__(self) -> Iterator[Frame]:
-        key_of_topic = {topic: key for key, topic in self.topics.by_key().items()}
+    def _key_of_topic(self) -> dict[str, str]:
+        """Topic -> stream key of the topics this pose source reads, checked against the bag's topics and types."""
+        by_key = self.topics.by_key(self.poses.keys)
+        key_of_topic = {topic: key for key, topic in by_key.items()}
+        if len(key_of_topic) < len(by_key):
+            shared = sorted({t for t in by_key.values() if list(by_key.values()).count(t) > 1})
+            raise BagError(f"{self.path}: one topic for several streams: {', '.join(shared)}")
         present = bag_topics(self.path)
+        listing = ", ".join(f"{t} [{m}]" for t, m in sorted(present.items())) or "none"
         if not set(key_of_topic) & set(present):
-            listing = ", ".join(f"{t} [{m}]" for t, m in sorted(present.items())) or "none"
-            raise BagError(
-                f"{self.path}: none of the trial topics {sorted(key_of_topic)} are in the bag; it has: {listing}"
-            )
-        synchronizer = FrameSynchronizer(slop_ns=self.slop_ns, queue_size=1000)
+            raise BagError(f"{self.path}: none of the trial topics {sorted(key_of_topic)} are in the bag; it has: "
+                           f"{listing}")
+        for topic, key in key_of_topic.items():
+            if topic in present and present[topic] not in MESSAGE_TYPES[key]:
+                raise BagError(f"{self.path}: {topic} ({key}) is {present[topic]}, expected "
+                               f"{' or '.join(MESSAGE_TYPES[key])}")
+        missing = [f"{topic} ({key})" for topic, key in key_of_topic.items()
+                   if topic not in present and key != "tf_static"]  # static transforms may come from an option
+        if missing:
+            raise BagError(f"{self.path}: no {', '.join(missing)} in the bag (pose source {self.poses.source}); "
+                           f"it has: {listing}")
+        if self.poses.source != "pose" and self.topics.pose in present and self.topics.pose not in key_of_topic:
+            LOGGER.info("%s: %s is not read (pose source %s)", self.path.name, self.topics.pose, self.poses.source)
+        return key_of_topic
+
+    def __iter__(self) -> Iterator[Frame]:
+        key_of_topic = self._key_of_topic()
+        assembler = FrameAssembler(self.poses, self.slop_ns, queue_size=1000)
         for bag_message in iter_bag_messages(self.path, key_of_topic):
-            message = bag_message.decode()
-            result = synchronizer.push(key_of_topic[bag_message.topic], stamp_to_ns(message.header.stamp), message)
-            for problem in result.problems:
-                self._skip("unsynchronised", problem)
-            for matched in result.matched:
-                try:
-                    frame = frame_from_messages(*(matched[key] for key in FRAME_KEYS))
-                except ConversionError as error:
-                    stamp = stamp_to_ns(matched["color"].header.stamp)
-                    self._skip(str(error), f"frame {stamp}: {error}")
-                    continue
-                self.stats.frames += 1
-                yield frame
-        leftover = max(synchronizer.pending().values(), default=0)
+            yield from self._frames(assembler.push(key_of_topic[bag_message.topic], bag_message.decode()))
+        yield from self._frames(assembler.finish())
+        leftover = max(assembler.synchronizer.pending().values(), default=0)
         if leftover:
             self._skip("incomplete", f"{leftover} frame(s) at the end of the bag lack some topics")
+
+    def _frames(self, result: AssemblyResult) -> Iterator[Frame]:
+        for reason, detail in result.problems:
+            self._skip(reason, detail)
+        self.stats.frames += len(result.frames)
+        yield from result.frames
 
     def _skip(self, reason: str, detail: str) -> None:
         self.stats.skipped[reason] += 1
@@ -176,38 +211,117 @@ class TrialReader:
 
 
 def bag_message(spec: MessageFields) -> Any:
-    """MessageFields -> the rosbags Jazzy typestore message (nested messages built first)."""
-    return TYPESTORE.types[spec.type_name](**{
-        name: bag_message(value) if isinstance(value, MessageFields) else value for name, value in spec.fields.items()
-    })
+    """MessageFields -> the rosbags Jazzy typestore message (nested messages, also in lists, built first)."""
+
+    def built(value: Any) -> Any:
+        if isinstance(value, MessageFields):
+            return bag_message(value)
+        return [built(item) for item in value] if isinstance(value, list) else value
+
+    return TYPESTORE.types[spec.type_name](**{name: built(value) for name, value in spec.fields.items()})
 
 
-def frame_messages(frame: Frame) -> dict[str, Any]:
-    """Frame -> rosbags messages of the five contract topics (key -> message)."""
-    return {key: bag_message(spec) for key, spec in frame_message_fields(frame, CAMERA_FRAME, WORLD_FRAME).items()}
+@dataclass(frozen=True)
+class TrialFormat:
+    """How write_trial records a trial. pose_source: the camera pose as PoseStamped ("pose"), as /tf
+    (world -> base_link, stamped TRANSFORM_LEAD_NS before each image but the first and last, interpolated along
+    the path) + /tf_static (base_link -> camera, CAMERA_IN_BASE) ("tf"), or as nav_msgs/Odometry of base_link at
+    the same stamps, no /tf_static ("odometry"; the reader needs camera_in_base = CAMERA_IN_BASE). colour: raw |
+    jpeg | png; depth: raw | png (compressedDepth 16UC1); masks: raw | png; a compressed stream goes on
+    image_transport's sub-topic."""
+
+    pose_source: str = "pose"
+    colour: str = "raw"
+    depth: str = "raw"
+    masks: str = "raw"
+
+    def __post_init__(self) -> None:
+        for name, value, allowed in (("pose_source", self.pose_source, POSE_SOURCES),
+                                     ("colour", self.colour, ("raw", "jpeg", "png")),
+                                     ("depth", self.depth, ("raw", "png")), ("masks", self.masks, ("raw", "png"))):
+            if value not in allowed:
+                raise ValueError(f"trial format {name} '{value}' is not one of {', '.join(allowed)}")
+
+    def topics(self, topics: TrialTopics) -> TrialTopics:
+        """The topic names written: compressed streams on <topic>/compressed (depth: /compressedDepth)."""
+        return replace(topics, **{key: f"{getattr(topics, key)}/{suffix}" for key, value, suffix in (
+            ("color", self.colour, "compressed"), ("depth", self.depth, "compressedDepth"),
+            ("instances", self.masks, "compressed")) if value != "raw"})
+
+    def types(self) -> dict[str, str]:
+        """Stream key -> message type of every stream written."""
+        images = {key: IMAGE_TYPE if value == "raw" else COMPRESSED_TYPE
+                  for key, value in (("color", self.colour), ("depth", self.depth), ("instances", self.masks))}
+        poses = {"pose": ("pose",), "tf": ("tf", "tf_static"), "odometry": ("odometry",)}[self.pose_source]
+        return {**images, **{key: MESSAGE_TYPES[key][0] for key in ("camera_info", *poses)}}
 
 
-def write_trial(path: Path, frames: Iterable[Frame], topics: TrialTopics = TrialTopics()) -> int:
-    """Write Frames as a contract trial bag (rosbag2 directory, MCAP with zstd chunks); returns the frame count."""
+def frame_messages(frame: Frame, trial_format: TrialFormat = TrialFormat()) -> dict[str, Any]:
+    """Frame -> rosbags messages of its image topics and CameraInfo (and PoseStamped with the pose source)."""
+    fields = frame_message_fields(frame, CAMERA_FRAME, WORLD_FRAME)
+    stamp = frame.stamp_ns
+    if trial_format.colour != "raw":
+        fields["color"] = compressed_image_message_fields(
+            *compressed_colour_data(frame.rgb, trial_format.colour), stamp, CAMERA_FRAME)
+    if trial_format.depth != "raw":
+        fields["depth"] = compressed_image_message_fields(*compressed_depth_data(frame.depth_m), stamp, CAMERA_FRAME)
+    if trial_format.masks != "raw":
+        fields["instances"] = compressed_image_message_fields(*compressed_instances_data(frame.instances), stamp,
+                                                              CAMERA_FRAME)
+    if trial_format.pose_source != "pose":
+        del fields["pose"]
+    return {key: bag_message(spec) for key, spec in fields.items()}
+
+
+def _transform_messages(trial_format: TrialFormat, T_world_base: np.ndarray, stamp_ns: int) -> dict[str, Any]:
+    """The dynamic pose stream's message at one stamp (/tf or Odometry of base_link)."""
+    if trial_format.pose_source == "tf":
+        return {"tf": bag_message(tf_message_fields([(T_world_base, stamp_ns, WORLD_FRAME, BASE_FRAME)]))}
+    return {"odometry": bag_message(odometry_message_fields(T_world_base, stamp_ns, WORLD_FRAME, BASE_FRAME))}
+
+
+def write_trial(path: Path, frames: Iterable[Frame], topics: TrialTopics = TrialTopics(),
+                trial_format: TrialFormat = TrialFormat()) -> int:
+    """Write Frames as a trial bag (rosbag2 directory, MCAP with zstd chunks); returns the frame count."""
     path = Path(path)
     if path.exists():
         raise BagError(f"{path} exists already")
     path.parent.mkdir(parents=True, exist_ok=True)
     count = 0
+    types = trial_format.types()
+    base_in_camera = np.linalg.inv(pose_values_to_matrix(CAMERA_IN_BASE))
     writer = Writer(path, version=9, storage_plugin=StoragePlugin.MCAP)
     writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
     with writer:
-        connections = {
-            key: writer.add_connection(topic, TOPIC_TYPES[key], typestore=TYPESTORE)
-            for key, topic in topics.by_key().items()
-        }
+        connections = {key: writer.add_connection(topic, types[key], typestore=TYPESTORE)
+                       for key, topic in trial_format.topics(topics).by_key(types).items()}
+
+        def write(messages: dict[str, Any], log_time_ns: int) -> None:
+            for key, message in messages.items():
+                writer.write(connections[key], log_time_ns, bytes(TYPESTORE.serialize_cdr(message, types[key])))
+
+        previous: Frame | None = None
         for frame in frames:
             try:
-                messages = frame_messages(frame)
+                messages = frame_messages(frame, trial_format)
             except ConversionError as error:
                 raise BagError(str(error)) from error
-            for key, message in messages.items():
-                data = TYPESTORE.serialize_cdr(message, TOPIC_TYPES[key])
-                writer.write(connections[key], frame.stamp_ns, bytes(data))
+            if trial_format.pose_source != "pose":
+                base = frame.T_world_cam @ base_in_camera
+                if previous is None:  # the first sample at the first image, the static camera transform with it
+                    stamp = frame.stamp_ns
+                    if "tf_static" in connections:
+                        write({"tf_static": bag_message(tf_message_fields([(np.linalg.inv(base_in_camera), stamp,
+                                                                            BASE_FRAME, CAMERA_FRAME)]))}, stamp)
+                else:  # where the base was TRANSFORM_LEAD_NS before this image, on the way from the previous one
+                    stamp = frame.stamp_ns - TRANSFORM_LEAD_NS
+                    fraction = 1.0 - TRANSFORM_LEAD_NS / (frame.stamp_ns - previous.stamp_ns)
+                    base = interpolate(previous.T_world_cam @ base_in_camera, base, max(fraction, 0.0))
+                write(_transform_messages(trial_format, base, stamp), stamp)
+            write(messages, frame.stamp_ns)
+            previous = frame
             count += 1
+        if previous is not None and trial_format.pose_source != "pose":  # and the last at the last image
+            write(_transform_messages(trial_format, previous.T_world_cam @ base_in_camera, previous.stamp_ns),
+                  previous.stamp_ns)
     return count

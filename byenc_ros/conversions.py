@@ -160,52 +160,32 @@ def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
     return float(x), float(y), float(z), float(w)
 
 
-def pose_to_matrix(pose: Any) -> np.ndarray:
-    """geometry_msgs/Pose -> (4, 4) float64; rejects NaN and clearly non-unit quaternions."""
-    p, q = pose.position, pose.orientation
-    values = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
+def pose_values_to_matrix(values: Any, what: str = "pose") -> np.ndarray:
+    """(x, y, z, qx, qy, qz, qw) -> (4, 4) float64; rejects NaN and clearly non-unit quaternions."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != (7,):
+        raise ConversionError(f"{what} needs 7 numbers (x y z qx qy qz qw), got {values.size}")
     if not np.all(np.isfinite(values)):
-        raise ConversionError("pose contains NaN or inf")
+        raise ConversionError(f"{what} contains NaN or inf")
     norm = float(np.linalg.norm(values[3:]))
     if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-        raise ConversionError(f"pose quaternion is not unit length (norm {norm:.4f})")
+        raise ConversionError(f"{what} quaternion is not unit length (norm {norm:.4f})")
     T = np.eye(4)
     T[:3, :3] = quaternion_to_rotation(*(values[3:] / norm))
     T[:3, 3] = values[:3]
     return T
 
 
+def pose_to_matrix(pose: Any) -> np.ndarray:
+    """geometry_msgs/Pose -> (4, 4) float64; rejects NaN and clearly non-unit quaternions."""
+    p, q = pose.position, pose.orientation
+    return pose_values_to_matrix([p.x, p.y, p.z, q.x, q.y, q.z, q.w])
+
+
 def matrix_to_pose_fields(T: np.ndarray) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
     """(4, 4) pose -> ((x, y, z), (qx, qy, qz, qw))."""
     position = (float(T[0, 3]), float(T[1, 3]), float(T[2, 3]))
     return position, rotation_to_quaternion(T[:3, :3])
-
-
-def frame_from_messages(color: Any, depth: Any, instances: Any, camera_info: Any, pose_stamped: Any) -> Frame:
-    """The five contract messages of one frame -> Frame; raises ConversionError naming the problem."""
-    rgb = rgb_from_image(color)
-    depth_m = depth_from_image(depth)
-    ids = instances_from_image(instances)
-    if rgb.shape[:2] != depth_m.shape or ids.shape != depth_m.shape:
-        raise ConversionError(
-            f"image sizes differ: colour {rgb.shape[1]}x{rgb.shape[0]}, depth {depth_m.shape[1]}x"
-            f"{depth_m.shape[0]}, instances {ids.shape[1]}x{ids.shape[0]}"
-        )
-    K = intrinsics_from_camera_info(camera_info)
-    if int(camera_info.width) and int(camera_info.height) and (
-        int(camera_info.width), int(camera_info.height)) != (depth_m.shape[1], depth_m.shape[0]):
-        raise ConversionError(
-            f"camera_info is {camera_info.width}x{camera_info.height}, images are "
-            f"{depth_m.shape[1]}x{depth_m.shape[0]}"
-        )
-    return Frame(
-        stamp_ns=stamp_to_ns(color.header.stamp),
-        rgb=rgb,
-        depth_m=depth_m,
-        instances=ids,
-        K=K,
-        T_world_cam=pose_to_matrix(pose_stamped.pose),
-    )
 
 
 def image_fields(array: np.ndarray, encoding: str) -> dict[str, Any]:
@@ -283,13 +263,47 @@ def camera_info_message_fields(K: np.ndarray, width: int, height: int, stamp_ns:
                                                         **camera_info_fields(K, width, height), "roi": roi})
 
 
-def pose_message_fields(T: np.ndarray, stamp_ns: int, frame_id: str) -> MessageFields:
+def _pose_fields(T: np.ndarray) -> MessageFields:
     (x, y, z), (qx, qy, qz, qw) = matrix_to_pose_fields(T)
-    pose = MessageFields("geometry_msgs/msg/Pose", {
+    return MessageFields("geometry_msgs/msg/Pose", {
         "position": MessageFields("geometry_msgs/msg/Point", {"x": x, "y": y, "z": z}),
         "orientation": MessageFields("geometry_msgs/msg/Quaternion", {"x": qx, "y": qy, "z": qz, "w": qw}),
     })
-    return MessageFields("geometry_msgs/msg/PoseStamped", {"header": header_fields(stamp_ns, frame_id), "pose": pose})
+
+
+def _vector3(x: float, y: float, z: float) -> MessageFields:
+    return MessageFields("geometry_msgs/msg/Vector3", {"x": x, "y": y, "z": z})
+
+
+def pose_message_fields(T: np.ndarray, stamp_ns: int, frame_id: str) -> MessageFields:
+    return MessageFields("geometry_msgs/msg/PoseStamped",
+                         {"header": header_fields(stamp_ns, frame_id), "pose": _pose_fields(T)})
+
+
+def tf_message_fields(transforms: list[tuple[np.ndarray, int, str, str]]) -> MessageFields:
+    """[(T_parent_child, stamp_ns, parent, child), ...] -> tf2_msgs/TFMessage fields."""
+    stamped = []
+    for T, stamp_ns, parent, child in transforms:
+        (x, y, z), (qx, qy, qz, qw) = matrix_to_pose_fields(T)
+        transform = MessageFields("geometry_msgs/msg/Transform", {
+            "translation": _vector3(x, y, z),
+            "rotation": MessageFields("geometry_msgs/msg/Quaternion", {"x": qx, "y": qy, "z": qz, "w": qw})})
+        stamped.append(MessageFields("geometry_msgs/msg/TransformStamped", {
+            "header": header_fields(stamp_ns, parent), "child_frame_id": child, "transform": transform}))
+    return MessageFields("tf2_msgs/msg/TFMessage", {"transforms": stamped})
+
+
+def odometry_message_fields(T: np.ndarray, stamp_ns: int, frame_id: str, child_frame_id: str) -> MessageFields:
+    """nav_msgs/Odometry fields of a pose T of child_frame_id in frame_id (zero twist, zero covariances)."""
+    twist = MessageFields("geometry_msgs/msg/Twist", {"linear": _vector3(0.0, 0.0, 0.0),
+                                                      "angular": _vector3(0.0, 0.0, 0.0)})
+    return MessageFields("nav_msgs/msg/Odometry", {
+        "header": header_fields(stamp_ns, frame_id), "child_frame_id": child_frame_id,
+        "pose": MessageFields("geometry_msgs/msg/PoseWithCovariance",
+                              {"pose": _pose_fields(T), "covariance": np.zeros(36)}),
+        "twist": MessageFields("geometry_msgs/msg/TwistWithCovariance",
+                               {"twist": twist, "covariance": np.zeros(36)}),
+    })
 
 
 def frame_message_fields(frame: Frame, camera_frame: str, world_frame: str) -> dict[str, MessageFields]:

@@ -14,7 +14,7 @@ class Frame:
     rgb: (H, W, 3) uint8. depth_m: (H, W) float32 metres, 0 or NaN = invalid.
     instances: (H, W) int32 instance ids, 0 = no instance.
     K: (3, 3) float64 intrinsics. T_world_cam: (4, 4) float64 pose of the camera
-    optical frame (x right, y down, z forward) in the world frame.
+    optical frame (x right, y down, z forward) in the world frame. frame_id: the images' frame ("" unknown).
     """
 
     stamp_ns: int
@@ -23,6 +23,7 @@ class Frame:
     instances: np.ndarray
     K: np.ndarray
     T_world_cam: np.ndarray
+    frame_id: str = ""
 
     @property
     def height(self) -> int:

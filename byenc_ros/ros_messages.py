@@ -50,6 +50,8 @@ def ros_message(spec: MessageFields) -> Any:
     for name, value in spec.fields.items():
         if isinstance(value, MessageFields):
             value = ros_message(value)
+        elif isinstance(value, list):
+            value = [ros_message(item) if isinstance(item, MessageFields) else item for item in value]
         elif isinstance(value, np.ndarray):
             value = byte_array(value) if value.dtype == np.uint8 else value.tolist()
         values[name] = value

@@ -6,16 +6,24 @@
 
 /**/mapper:
   ros__parameters:
-    # input Image topic (color)
+    # input color image topic: sensor_msgs/Image, or CompressedImage when the name ends in /compressed (depth: /compressedDepth), as image_transport names them
     color_topic: "camera/color/image_raw"
-    # input Image topic (depth)
+    # input depth image topic: sensor_msgs/Image, or CompressedImage when the name ends in /compressed (depth: /compressedDepth), as image_transport names them
     depth_topic: "camera/depth/image_raw"
-    # input Image topic (instances)
+    # input instances image topic: sensor_msgs/Image, or CompressedImage when the name ends in /compressed (depth: /compressedDepth), as image_transport names them
     instances_topic: "camera/instances/image_raw"
-    # input CameraInfo topic (camera_info)
+    # input CameraInfo topic
     camera_info_topic: "camera/color/camera_info"
-    # input PoseStamped topic (pose)
+    # input PoseStamped topic of the camera optical frame (pose_source pose)
     pose_topic: "camera/pose"
+    # input nav_msgs/Odometry topic of the robot base in world_frame (pose_source odometry)
+    odometry_topic: "odom"
+    # camera poses from a PoseStamped of the optical frame (pose) or from Odometry of the base plus camera_in_base (odometry) (one of: pose, odometry)
+    pose_source: "pose"
+    # pose_source odometry: x y z qx qy qz qw of the camera optical frame in the odometry's child frame (the base)
+    camera_in_base: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    # pose_source odometry: how long a frame waits for odometry past its stamp before it is dropped [s] (range [0.0, 60.0])
+    pose_wait_s: 1.0
     # output: per-frame partial observations (camera frame)
     observations_topic: "byenc/observations"
     # output: fused instance clouds (world frame), latched
@@ -92,7 +100,7 @@
     publish_rate_hz: 20.0
     # publish the final assignment after this long without votes [s] (range [0.1, 86400.0])
     idle_timeout_s: 5.0
-    # open world: new instances that are none of the reference objects (novelty score above the threshold calibrated on the reference bank) take no reference id
+    # open world: new instances that are none of the reference objects (novelty score above the threshold calibrated on the reference bank; in the final message also a cloud that does not fit its match's) take no reference id
     novelty: true
     # a matched object whose registered motion carries its centroid farther than this is moved [m] (range [0.0, 100.0])
     moved_threshold_m: 0.1

@@ -13,15 +13,17 @@ from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import StoragePlugin, Writer
 
 from byenc_ros.bag_io import (
-    TOPIC_TYPES,
     TYPESTORE,
     BagError,
+    TrialFormat,
     TrialReader,
     TrialTopics,
     frame_messages,
     write_trial,
 )
 from byenc_ros.sync import FRAME_KEYS
+
+TOPIC_TYPES = TrialFormat().types()
 
 
 def assert_same_frame(a, b) -> None:
@@ -48,7 +50,7 @@ def test_written_trial_reads_back_as_a_directory_and_as_a_bare_mcap(tmp_path: Pa
 def test_official_mcap_ros2_reader_decodes_the_same_messages(tmp_path: Path, plane_frames):
     bag = tmp_path / "trial"
     write_trial(bag, plane_frames)
-    topic_key = {topic: key for key, topic in TrialTopics().by_key().items()}
+    topic_key = {topic: key for key, topic in TrialTopics().by_key(FRAME_KEYS).items()}
     expected = {(f.stamp_ns, key): msg for f in plane_frames for key, msg in frame_messages(f).items()}
     seen = 0
     with next(bag.glob("*.mcap")).open("rb") as stream:
@@ -75,7 +77,7 @@ def write_messages(path: Path, frames: list, mutate) -> None:
     """Write contract messages, letting mutate(index, key, message) alter or drop (return None) each one."""
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
         connections = {key: writer.add_connection(topic, TOPIC_TYPES[key], typestore=TYPESTORE)
-                       for key, topic in TrialTopics().by_key().items()}
+                       for key, topic in TrialTopics().by_key(FRAME_KEYS).items()}
         for index, frame in enumerate(frames):
             for key, message in frame_messages(frame).items():
                 message = mutate(index, key, message)
@@ -143,4 +145,4 @@ def test_custom_topic_names(tmp_path: Path, plane_frames):
     topics = TrialTopics(color="/rgb", depth="/d", instances="/seg", camera_info="/info", pose="/odom_cam")
     write_trial(tmp_path / "renamed", plane_frames, topics)
     assert len(list(TrialReader(tmp_path / "renamed", topics))) == len(plane_frames)
-    assert set(FRAME_KEYS) == set(topics.by_key())
+    assert set(topics.by_key()) == {*FRAME_KEYS, "tf", "tf_static", "odometry"}

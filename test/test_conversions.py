@@ -10,7 +10,6 @@ from byenc_ros.conversions import (
     IMAGE_ENCODINGS,
     ConversionError,
     depth_from_image,
-    frame_from_messages,
     image_fields,
     image_to_array,
     instances_from_image,
@@ -20,6 +19,7 @@ from byenc_ros.conversions import (
     quaternion_to_rotation,
     rgb_from_image,
 )
+from byenc_ros.frame_assembly import frame_from_messages
 from byenc_ros.wire import CLOUD_FIELDS, CLOUD_POINT_STEP, pack_cloud, unpack_cloud
 
 TYPES = get_typestore(Stores.ROS2_JAZZY).types
@@ -149,14 +149,13 @@ def test_all_zero_intrinsics_are_rejected():
 
 def test_frame_from_messages_checks_sizes():
     rgb = np.zeros((5, 7, 3), np.uint8)
-    stamped = TYPES["geometry_msgs/msg/PoseStamped"](header=header(), pose=pose_message(np.eye(4)))
     info = camera_info([5, 0, 3, 0, 6, 2, 0, 0, 1])
     frame = frame_from_messages(image(rgb, "rgb8"), image(np.ones((5, 7), np.uint16), "16UC1"),
-                                image(np.ones((5, 7), np.uint16), "16UC1"), info, stamped)
+                                image(np.ones((5, 7), np.uint16), "16UC1"), info, np.eye(4))
     assert frame.stamp_ns == 5_000_000_007 and frame.depth_m.shape == (5, 7)
     with pytest.raises(ConversionError, match="image sizes differ"):
         frame_from_messages(image(rgb, "rgb8"), image(np.ones((4, 7), np.uint16), "16UC1"),
-                            image(np.ones((5, 7), np.uint16), "16UC1"), info, stamped)
+                            image(np.ones((5, 7), np.uint16), "16UC1"), info, np.eye(4))
 
 
 def test_point_cloud_round_trip_with_row_padding_and_big_endian():

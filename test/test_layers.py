@@ -97,14 +97,14 @@ def test_method_assignments_from_one_state():
 def test_rosbags_and_rclpy_builders_give_the_same_contract_messages():
     from rclpy.serialization import deserialize_message
 
-    from byenc_ros.bag_io import CAMERA_FRAME, TOPIC_TYPES, TYPESTORE, WORLD_FRAME, frame_messages
+    from byenc_ros.bag_io import CAMERA_FRAME, TYPESTORE, WORLD_FRAME, TrialFormat, frame_messages
     from byenc_ros.ros_messages import frame_messages as ros_frame_messages
 
-    frame = plane_frame(1)
+    frame, types = plane_frame(1), TrialFormat().types()
     from_bag, from_rclpy = frame_messages(frame), ros_frame_messages(frame, CAMERA_FRAME, WORLD_FRAME)
-    assert set(from_bag) == set(from_rclpy) == set(TOPIC_TYPES)
+    assert set(from_bag) == set(from_rclpy) == set(types)
     for key, message in from_bag.items():
-        received = deserialize_message(bytes(TYPESTORE.serialize_cdr(message, TOPIC_TYPES[key])), type(from_rclpy[key]))
+        received = deserialize_message(bytes(TYPESTORE.serialize_cdr(message, types[key])), type(from_rclpy[key]))
         assert received == from_rclpy[key], key  # every field (CDR padding bytes may differ)
 
 

@@ -11,18 +11,18 @@ from visualization_msgs.msg import Marker
 
 from byenc_ros.conversions import (
     depth_from_image,
-    frame_from_messages,
     image_message_fields,
     instances_from_image,
+    pose_to_matrix,
     rgb_from_image,
     stamp_to_ns,
 )
+from byenc_ros.frame_assembly import frame_from_messages
 from byenc_ros.live import WarningThrottle, frame_problems, problem_kind
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes import association_node, encoder_node, mapper_node
 from byenc_ros.resources import resource_path
 from byenc_ros.ros_messages import association_markers, cloud_message, frame_messages, message_class, ros_message
-from byenc_ros.sync import FRAME_KEYS
 from byenc_ros.wire import (
     clouds_from_instances,
     instances_cloud,
@@ -84,7 +84,8 @@ def test_instance_map_cloud_round_trip():
 def test_frame_messages_convert_back_to_the_frame():
     frame = plane_frame(2)
     messages = frame_messages(frame, "camera", "map")
-    converted = frame_from_messages(*(messages[key] for key in FRAME_KEYS))
+    converted = frame_from_messages(messages["color"], messages["depth"], messages["instances"],
+                                    messages["camera_info"], pose_to_matrix(messages["pose"].pose))
     np.testing.assert_array_equal(converted.rgb, frame.rgb)
     np.testing.assert_allclose(converted.depth_m, frame.depth_m, atol=5e-4)
     np.testing.assert_array_equal(converted.instances, frame.instances)

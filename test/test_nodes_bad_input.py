@@ -31,10 +31,10 @@ from visualization_msgs.msg import MarkerArray
 
 from byenc_ros.bank import MemoryBank
 from byenc_ros.conversions import image_message_fields, stamp_to_ns
+from byenc_ros.frame_assembly import MESSAGE_TYPES
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes.common import latched_qos, reliable_qos
-from byenc_ros.nodes.mapper_node import MESSAGE_TYPES
-from byenc_ros.ros_messages import cloud_message, frame_messages, ros_message
+from byenc_ros.ros_messages import cloud_message, frame_messages, message_class, ros_message
 from byenc_ros.scene_model import BANK_NAME
 from byenc_ros.sync import FRAME_KEYS
 from byenc_ros.wire import instances_cloud, observation_cloud, votes_payload
@@ -95,7 +95,7 @@ class Harness:
 class MapperHarness(Harness):
     def __init__(self, probe: Probe, process: NodeProcess):
         super().__init__(probe, process, "mapper")
-        self.publishers = {key: probe.node.create_publisher(MESSAGE_TYPES[key], CAMERA_TOPICS[key],
+        self.publishers = {key: probe.node.create_publisher(message_class(MESSAGE_TYPES[key][0]), CAMERA_TOPICS[key],
                                                             reliable_qos(20)) for key in FRAME_KEYS}
         self.clouds = probe.record(PointCloud2, "/byenc/observations", reliable_qos(50))
         self.frame_index = itertools.count()
@@ -357,6 +357,10 @@ def test_finalize_service_publishes_the_final_assignment_and_markers(association
     ("encoder_node", ["model_dir:=MODEL", "k:=-3"], "encoder: parameter k -3 is outside its range [1, 1000]"),
     ("mapper_node", ["input_qos_depth:=0"], "mapper: parameter input_qos_depth 0 is outside its range [1, 1000]"),
     ("mapper_node", ["sync_slop_s:=fast"], "mapper: parameter sync_slop_s 'fast' is a str, expected a float"),
+    ("mapper_node", ["pose_source:=tf"], "mapper: parameter pose_source 'tf' is not one of pose, odometry"),
+    ("mapper_node", ["camera_in_base:=[1.0, 2.0]"], "parameter camera_in_base [1.0, 2.0] has 2 numbers, expected 7"),
+    ("mapper_node", ["pose_source:=odometry", "camera_in_base:=[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 2.0]"],
+     "mapper: parameter camera_in_base: camera_in_base quaternion is not unit length (norm 2.0000)"),
     ("association_node", ["model_dir:=MODEL", "method:=bye+clip", "clip_weights:=/nonexistent/clip.bin"],
      "CLIP checkpoint /nonexistent/clip.bin does not exist"),
 ])

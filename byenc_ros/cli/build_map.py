@@ -12,7 +12,7 @@ from byenc_ros.cli.common import (
     add_trial_arguments,
     configure_logging,
     map_config_from_args,
-    topics_from_args,
+    reader_from_args,
 )
 from byenc_ros.mapping import InstanceMap, draw_top_down
 
@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     add_trial_arguments(parser)
     args = parser.parse_args(argv)
     configure_logging(args.verbose)
-    reader = TrialReader(args.bag, topics_from_args(args), args.slop)
+    reader = reader_from_args(parser, args, args.bag)
     started = time.perf_counter()
     try:
         instance_map = build_map(reader, args.out, InstanceMap(map_config_from_args(args)))

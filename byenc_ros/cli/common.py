@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import logging
+from pathlib import Path
 
-from byenc_ros.bag_io import TrialTopics
+from byenc_ros.bag_io import WORLD_FRAME, TrialReader, TrialTopics
+from byenc_ros.frame_assembly import POSE_SOURCES, PoseSourceConfig
 from byenc_ros.mapping import MapConfig
 
 
@@ -16,11 +18,21 @@ def configure_logging(verbose: bool = False) -> None:
 
 
 def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
-    """Topic names, sync slop and back-projection limits of the trial contract."""
-    defaults, map_defaults = TrialTopics(), MapConfig()
+    """Topic names, pose source, sync slop and back-projection limits of the trial contract."""
+    defaults, map_defaults, pose_defaults = TrialTopics(), MapConfig(), PoseSourceConfig()
     group = parser.add_argument_group("trial contract")
     for key, topic in defaults.by_key().items():
-        group.add_argument(f"--{key.replace('_', '-')}-topic", default=topic, help=f"default {topic}")
+        kind = " (Image or CompressedImage, as the bag says)" if key in ("color", "depth", "instances") else ""
+        group.add_argument(f"--{key.replace('_', '-')}-topic", default=topic, help=f"default {topic}{kind}")
+    group.add_argument("--pose-source", choices=POSE_SOURCES, default=pose_defaults.source,
+                       help="camera poses from PoseStamped on --pose-topic (pose, default), /tf + /tf_static (tf) "
+                            "or Odometry on --odometry-topic plus --camera-in-base or /tf_static (odometry)")
+    group.add_argument("--world-frame", default=WORLD_FRAME, help=f"tf / odometry: the map's frame (default "
+                                                                  f"{WORLD_FRAME})")
+    group.add_argument("--camera-frame", default="", help="tf / odometry: the camera frame looked up (default: the "
+                                                          "colour image's frame_id)")
+    group.add_argument("--camera-in-base", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
+                       help="odometry: the camera frame in the odometry's child frame (default: from /tf_static)")
     group.add_argument("--slop", type=float, default=0.02, help="approximate-time sync slop [s] (default 0.02)")
     group.add_argument("--min-points", type=int, default=map_defaults.min_points,
                        help=f"minimum valid points of a mask observation (default {map_defaults.min_points})")
@@ -31,6 +43,17 @@ def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
 
 def topics_from_args(args: argparse.Namespace) -> TrialTopics:
     return TrialTopics(**{key: getattr(args, f"{key}_topic") for key in TrialTopics().by_key()})
+
+
+def reader_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, bag: Path) -> TrialReader:
+    """The TrialReader of a bag with the trial-contract arguments (topics, slop, pose source); a bad
+    --camera-in-base is a usage error (exit 2)."""
+    try:
+        poses = PoseSourceConfig(args.pose_source, args.world_frame, args.camera_frame,
+                                 tuple(args.camera_in_base or ()))
+    except ValueError as error:
+        parser.error(str(error))
+    return TrialReader(bag, topics_from_args(args), args.slop, poses)
 
 
 def map_config_from_args(args: argparse.Namespace) -> MapConfig:

@@ -9,10 +9,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from byenc_ros.bag_io import BagError, TrialReader
+from byenc_ros.bag_io import BagError
 from byenc_ros.bank import BankError
 from byenc_ros.checkpoint import CheckpointError
-from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, topics_from_args
+from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, reader_from_args
 from byenc_ros.evaluation import (
     draw_changes_map,
     draw_success_chart,
@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         reported_model_free: set[str] = set()  # appearance/clip alone do not depend on the model
         for n, model_dir in enumerate(args.model):
             model = SceneModel.load(model_dir, args.device)
-            reader = TrialReader(args.bag, topics_from_args(args), args.slop)
+            reader = reader_from_args(parser, args, args.bag)
             frames = tqdm(reader, desc=f"associate {args.bag.name}", unit="frame", disable=args.no_progress)
             trial = associate_trial(model, frames, args.k, map_config_from_args(args))
             novelty = None if args.closed_world else calibrate_novelty(model.bank, args.k)

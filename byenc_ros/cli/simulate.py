@@ -8,6 +8,9 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from byenc_ros.bag_io import CAMERA_IN_BASE, TrialFormat
+from byenc_ros.frame_assembly import POSE_SOURCES
+
 if TYPE_CHECKING:
     from byenc_ros.sim.simulator import SimulationReport
 
@@ -63,6 +66,17 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"reference objects absent from the new trial (default {DEFAULT_REMOVED})")
     parser.add_argument("--depth-noise", type=float, default=DEFAULT_DEPTH_NOISE_M, metavar="SIGMA",
                         help=f"depth noise sigma at 1 m, grows as z^2 [m] (default {DEFAULT_DEPTH_NOISE_M})")
+    parser.add_argument("--pose-source", choices=POSE_SOURCES, default="pose",
+                        help="camera poses as PoseStamped (pose, default), /tf + /tf_static (tf: map -> base_link "
+                             "at the image rate, stamped 23 ms before each image, base_link -> camera static) or "
+                             "nav_msgs/Odometry of base_link on /odom (odometry; read it with --camera-in-base "
+                             f"{' '.join(str(v) for v in CAMERA_IN_BASE)})")
+    parser.add_argument("--color-format", choices=("raw", "jpeg", "png"), default="raw",
+                        help="colour as Image (raw, default) or CompressedImage on <topic>/compressed")
+    parser.add_argument("--depth-format", choices=("raw", "png"), default="raw",
+                        help="depth as Image (raw, default) or compressedDepth png on <topic>/compressedDepth")
+    parser.add_argument("--mask-format", choices=("raw", "png"), default="raw",
+                        help="instance masks as Image (raw, default) or png CompressedImage on <topic>/compressed")
     parser.add_argument("--easy", action="store_true", help="turn every realism option off")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name, meaning in REALISM_FLAGS.items():
@@ -81,7 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         report = simulate(args.out, args.seed, frames=args.frames, width=args.width, height=args.height,
                           move_fraction=args.move_fraction, add=args.add, remove=args.remove,
                           depth_noise=args.depth_noise, realism=realism, num_objects=args.objects,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress,
+                          trial_format=TrialFormat(args.pose_source, args.color_format, args.depth_format,
+                                                   args.mask_format))
     except ValueError as error:
         print(f"simulate: {error}", file=sys.stderr)
         return 2

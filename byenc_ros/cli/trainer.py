@@ -9,9 +9,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from byenc_ros.bag_io import BagError, TrialReader
+from byenc_ros.bag_io import BagError
 from byenc_ros.checkpoint import CheckpointError
-from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, topics_from_args
+from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_config_from_args, reader_from_args
 from byenc_ros.resources import resource_path
 from byenc_ros.scene_training import train_scene_model
 from byenc_ros.training import TrainConfig
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     config = TrainConfig.from_yaml(args.config or resource_path("config", "train_default.yaml"))
     overrides = {"arch": args.arch, "device": args.device, "progress": False if args.no_progress else None}
     config = replace(config, **{k: v for k, v in overrides.items() if v is not None})
-    reader = TrialReader(args.bag, topics_from_args(args), args.slop)
+    reader = reader_from_args(parser, args, args.bag)
     try:
         frames = tqdm(reader, desc="map reference trial", unit="frame", disable=args.no_progress)
         summary = train_scene_model(frames, args.out, config, map_config_from_args(args))

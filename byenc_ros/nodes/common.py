@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import array
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -35,6 +36,13 @@ class ParameterSpec:
         kind = type(self.default)
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)  # `-p rate:=5` reads as an integer
+        if kind is list:  # a list of numbers (rclpy gives arrays as array.array, or ints where all are whole)
+            if not isinstance(value, list | tuple | array.array) or not all(
+                    isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+                raise ValueError("is not a list of numbers")
+            if len(value) != len(self.default):
+                raise ValueError(f"has {len(value)} numbers, expected {len(self.default)}")
+            value = [float(v) for v in value]
         if type(value) is not kind:
             raise ValueError(f"is a {type(value).__name__}, expected a {kind.__name__}")
         if self.range is not None and not self.range[0] <= value <= self.range[1]:

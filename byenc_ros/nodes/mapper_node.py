@@ -1,5 +1,6 @@
-"""`mapper`: the five contract topics -> synchronised frames -> instance map; publishes each frame's partial
-observations on byenc/observations and, at a low rate, the fused instance map on byenc/instances."""
+"""`mapper`: colour, depth and mask images (raw or compressed), CameraInfo and the camera pose (PoseStamped, or
+nav_msgs/Odometry of the base plus the camera extrinsic) -> synchronised frames -> instance map; publishes each
+frame's partial observations on byenc/observations and, at a low rate, the fused instance map on byenc/instances."""
 
 from __future__ import annotations
 
@@ -10,13 +11,14 @@ from pathlib import Path
 from typing import Any
 
 import rclpy
-from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
-from sensor_msgs.msg import CameraInfo, Image, PointCloud2
+from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from byenc_ros.bag_io import CAMERA_FRAME, WORLD_FRAME, TrialTopics
-from byenc_ros.conversions import ConversionError, frame_from_messages, stamp_to_ns
+from byenc_ros.conversions import ConversionError
+from byenc_ros.frame_assembly import IMAGE_KEYS, MESSAGE_TYPES, FrameAssembler, PoseSourceConfig, image_topic_type
+from byenc_ros.frames import Frame
 from byenc_ros.live import frame_problems
 from byenc_ros.mapping import INSTANCES_NAME, MAP_DIR, InstanceMap, MapConfig, load_instance_clouds
 from byenc_ros.nodes.common import (
@@ -32,8 +34,7 @@ from byenc_ros.nodes.common import (
     sensor_qos,
     spin_nodes,
 )
-from byenc_ros.ros_messages import cloud_message
-from byenc_ros.sync import FRAME_KEYS, FrameSynchronizer
+from byenc_ros.ros_messages import cloud_message, message_class
 from byenc_ros.visibility import PlaceChecker, place_config
 from byenc_ros.wire import (
     INSTANCES_TOPIC,
@@ -44,13 +45,27 @@ from byenc_ros.wire import (
     place_checks_payload,
 )
 
-MESSAGE_TYPES = {"color": Image, "depth": Image, "instances": Image, "camera_info": CameraInfo,
-                 "pose": PoseStamped}
+LIVE_POSE_SOURCES = ("pose", "odometry")  # tf needs tf2_msgs, which is not installable here
 _TOPICS, _MAP = TrialTopics(), MapConfig()
+_TOPIC_DESCRIPTIONS = {
+    **{key: f"input {key} image topic: sensor_msgs/Image, or CompressedImage when the name ends in /compressed "
+            "(depth: /compressedDepth), as image_transport names them" for key in IMAGE_KEYS},
+    "camera_info": "input CameraInfo topic", "pose": "input PoseStamped topic of the camera optical frame "
+                                                     "(pose_source pose)",
+    "odometry": "input nav_msgs/Odometry topic of the robot base in world_frame (pose_source odometry)",
+}
 PARAMETERS: ParameterTable = {
     # relative names: /camera/... in the root namespace, /<ns>/camera/... under `-r __ns:=/<ns>`
-    **{f"{key}_topic": ParameterSpec(topic.lstrip("/"), f"input {MESSAGE_TYPES[key].__name__} topic ({key})")
-       for key, topic in _TOPICS.by_key().items()},
+    **{f"{key}_topic": ParameterSpec(topic.lstrip("/"), _TOPIC_DESCRIPTIONS[key])
+       for key, topic in _TOPICS.by_key((*IMAGE_KEYS, "camera_info", "pose", "odometry")).items()},
+    "pose_source": ParameterSpec("pose", "camera poses from a PoseStamped of the optical frame (pose) or from "
+                                         "Odometry of the base plus camera_in_base (odometry)",
+                                 choices=LIVE_POSE_SOURCES),
+    "camera_in_base": ParameterSpec([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+                                    "pose_source odometry: x y z qx qy qz qw of the camera optical frame in the "
+                                    "odometry's child frame (the base)"),
+    "pose_wait_s": ParameterSpec(1.0, "pose_source odometry: how long a frame waits for odometry past its stamp "
+                                      "before it is dropped [s]", (0.0, 60.0)),
     "observations_topic": ParameterSpec(OBSERVATIONS_TOPIC, "output: per-frame partial observations (camera frame)"),
     "instance_map_topic": ParameterSpec(INSTANCES_TOPIC, "output: fused instance clouds (world frame), latched"),
     "input_qos_depth": ParameterSpec(10, "history depth of the sensor-data QoS input subscriptions",
@@ -84,12 +99,19 @@ class MapperNode(Node):
         super().__init__("mapper", **kwargs)
         self.params = p = declare_parameters(self, PARAMETERS)
         self.problems = ProblemLog(self, p.warning_period_s)
-        self.synchronizer = FrameSynchronizer(FRAME_KEYS, int(round(p.sync_slop_s * 1e9)), p.sync_queue_size)
+        try:
+            poses = PoseSourceConfig(p.pose_source, p.world_frame, max_wait_s=p.pose_wait_s,
+                                     camera_in_base=tuple(p.camera_in_base) if p.pose_source == "odometry" else ())
+        except ValueError as error:
+            raise StartupError(f"mapper: parameter camera_in_base: {error}") from error
+        self.assembler = FrameAssembler(poses, int(round(p.sync_slop_s * 1e9)), p.sync_queue_size)
         self.instance_map = InstanceMap(MapConfig(min_points=p.min_points, depth_min_m=p.depth_min_m,
                                                   depth_max_m=p.depth_max_m, voxel_size_m=p.voxel_size_m,
                                                   keep_observations=False))
-        self.topics = {key: getattr(p, f"{key}_topic") for key in FRAME_KEYS}
-        self.received = dict.fromkeys(FRAME_KEYS, 0)
+        # odometry live: the extrinsic is camera_in_base (/tf_static needs tf2_msgs, not installable here)
+        keys = poses.synchronised_keys + (("odometry",) if p.pose_source == "odometry" else ())
+        self.topics = {key: getattr(p, f"{key}_topic") for key in keys}
+        self.received = dict.fromkeys(self.topics, 0)
         self.frames_mapped = 0
         self._last_stamp_ns: int | None = None
         self._map_changed = False
@@ -103,7 +125,8 @@ class MapperNode(Node):
             self.places = PlaceChecker(clouds, place_config(self.instance_map.config))
         self.place_checks_publisher = self.create_publisher(String, p.place_checks_topic, latched_qos())
         for key, topic in self.topics.items():
-            self.create_subscription(MESSAGE_TYPES[key], topic, partial(self._on_message, key),
+            type_name = image_topic_type(topic) if key in IMAGE_KEYS else MESSAGE_TYPES[key][0]
+            self.create_subscription(message_class(type_name), topic, partial(self._on_message, key),
                                      sensor_qos(p.input_qos_depth))
         self.observations_publisher = self.create_publisher(PointCloud2, p.observations_topic,
                                                             reliable_qos(p.output_qos_depth))
@@ -114,39 +137,37 @@ class MapperNode(Node):
 
     def _on_message(self, key: str, message: Any) -> None:
         self.received[key] += 1
-        result = self.synchronizer.push(key, stamp_to_ns(message.header.stamp), message)
-        for problem in result.problems:
+        try:
+            result = self.assembler.push(key, message)
+        except ConversionError as error:  # a transform that cannot be stored (NaN, non-unit quaternion, loop)
+            self.problems.warn(f"{self.topics[key]}: {error}, ignored")
+            return
+        for _, problem in result.problems:
             silent = [self.topics[k] for k, n in self.received.items() if n == 0]
             self.problems.warn(problem + (f"; nothing received yet on {', '.join(silent)}" if silent else ""))
-        for matched in result.matched:
-            self._process(matched)
+        for frame in result.frames:
+            self._process(frame)
 
-    def _process(self, matched: dict[str, Any]) -> None:
-        stamp_ns = stamp_to_ns(matched["color"].header.stamp)
-        try:
-            frame = frame_from_messages(*(matched[key] for key in FRAME_KEYS))
-        except ConversionError as error:
-            self.problems.warn(f"frame {stamp_ns}: {error}, skipped")
-            return
+    def _process(self, frame: Frame) -> None:
         for problem in frame_problems(frame):
-            self.problems.warn(f"frame {stamp_ns}: {problem}")
+            self.problems.warn(f"frame {frame.stamp_ns}: {problem}")
         if self.places is not None:
             self.places.update(frame)
         observations = self.instance_map.integrate(frame)
         self.frames_mapped += 1
-        self._last_stamp_ns = stamp_ns
+        self._last_stamp_ns = frame.stamp_ns
         self._map_changed = self._map_changed or bool(observations)
-        frame_id = matched["color"].header.frame_id or self.params.camera_frame
-        self.observations_publisher.publish(
-            cloud_message(*observation_cloud(observations, frame.T_world_cam), stamp_ns, frame_id))
+        self.observations_publisher.publish(cloud_message(*observation_cloud(observations, frame.T_world_cam),
+                                                          frame.stamp_ns, frame.frame_id or self.params.camera_frame))
 
     def destroy_node(self) -> None:
         """Say what was mapped before going away (the first thing to look at when frames seem to be missing).
         Not through the node's logger: after Ctrl-C its context is gone and /rosout cannot take it."""
         received = ", ".join(f"{key} {count}" for key, count in self.received.items())
+        dropped = self.assembler.synchronizer.dropped
         rclpy.logging.get_logger("byenc_ros").info(
-            f"{self.get_fully_qualified_name()}: {self.frames_mapped} frames mapped, {self.synchronizer.dropped} "
-            f"messages dropped by the synchroniser; messages received: {received}")
+            f"{self.get_fully_qualified_name()}: {self.frames_mapped} frames mapped, {dropped} messages dropped by "
+            f"the synchroniser, {self.assembler.dropped} frames without a camera pose; messages received: {received}")
         super().destroy_node()
 
     def _publish_instance_map(self) -> None:

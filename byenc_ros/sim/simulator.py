@@ -27,7 +27,7 @@ from PIL import Image
 from scipy import ndimage
 from tqdm import tqdm
 
-from byenc_ros.bag_io import write_trial
+from byenc_ros.bag_io import TrialFormat, write_trial
 from byenc_ros.evaluation import GT_FORMAT
 from byenc_ros.frames import Frame
 from byenc_ros.sim.scene import (
@@ -480,9 +480,10 @@ def directory_bytes(path: Path) -> int:
 def simulate(out_dir: Path, seed: int, *, frames: int = 300, width: int = 640, height: int = 480,
              move_fraction: float = 0.5, add: int = DEFAULT_ADDED, remove: int = DEFAULT_REMOVED,
              depth_noise: float = DEFAULT_DEPTH_NOISE_M, realism: Realism | None = None,
-             num_objects: int | None = None, progress: bool = False) -> SimulationReport:
-    """Write out_dir/reference/ and out_dir/new/ trial bags and out_dir/gt.json (see SceneSimulator.ground_truth);
-    with progress, a progress bar per trial on stderr."""
+             num_objects: int | None = None, progress: bool = False,
+             trial_format: TrialFormat = TrialFormat()) -> SimulationReport:
+    """Write out_dir/reference/ and out_dir/new/ trial bags (recorded as trial_format says) and out_dir/gt.json
+    (see SceneSimulator.ground_truth); with progress, a progress bar per trial on stderr."""
     config = SimConfig(seed, frames, width, height, move_fraction, add, remove, depth_noise, num_objects,
                        realism if realism is not None else Realism())
     out_dir = Path(out_dir)
@@ -493,7 +494,7 @@ def simulate(out_dir: Path, seed: int, *, frames: int = 300, width: int = 640, h
             start = time.perf_counter()
             rendered = tqdm(simulator.frames(trial), total=frames, desc=f"simulate {trial}", unit="frame",
                             disable=not progress)
-            count = write_trial(out_dir / trial, rendered)
+            count = write_trial(out_dir / trial, rendered, trial_format=trial_format)
             reports.append(TrialReport(trial, out_dir / trial, count, time.perf_counter() - start,
                                        directory_bytes(out_dir / trial)))
         gt = simulator.ground_truth()
