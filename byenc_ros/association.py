@@ -136,6 +136,26 @@ class AssociationState:
         if distances is not None and len(distances):
             self._distances.setdefault(new_id, []).append(float(np.mean(np.asarray(distances, np.float64))))
 
+    def merge(self, old_id: int, new_id: int) -> None:
+        """Count every observation of old_id as one of new_id (two instances found to be one object)."""
+        old_id, new_id = int(old_id), int(new_id)
+        if old_id not in self._counts:
+            return
+        counts = self._counts.setdefault(new_id, np.zeros(len(self._reference_ids), dtype=np.int64))
+        counts += self._counts.pop(old_id)
+        self._observations[new_id] = self._observations.get(new_id, 0) + self._observations.pop(old_id)
+        self._distances.setdefault(new_id, []).extend(self._distances.pop(old_id, []))
+
+    def restricted(self, new_ids: Collection[int]) -> AssociationState:
+        """A copy holding only the tallies of these new instances."""
+        kept = AssociationState(self._reference_ids)
+        for new_id in set(map(int, new_ids)) & set(self._counts):
+            kept._counts[new_id] = self._counts[new_id].copy()
+            kept._observations[new_id] = self._observations[new_id]
+            if new_id in self._distances:
+                kept._distances[new_id] = list(self._distances[new_id])
+        return kept
+
     def observations(self, new_id: int) -> int:
         """Number of observations of new_id counted so far (0 if never seen)."""
         return self._observations.get(int(new_id), 0)

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from byenc_ros.association import Assignment
+from byenc_ros.mapping import MapConfig
 from byenc_ros.open_world import ChangeReport
 
 GT_FORMAT = "byenc-gt/1"
@@ -298,3 +299,83 @@ def draw_changes_map(reference_clouds: dict[int, np.ndarray], new_clouds: dict[i
     figure.tight_layout()
     figure.savefig(path, dpi=120)
     plt.close(figure)
+
+
+@dataclass(frozen=True)
+class InstanceReport:
+    """How a trial's fused instances (per-frame ids) came out against its objects (gt.json frame_labels): objects
+    fused into exactly one instance, extra instances of an object (duplicates), instances holding a second object
+    (merges: >= 20 % of their pixels) and instances no object dominates (ghosts: none >= 50 %)."""
+
+    objects: int
+    exactly_one: int
+    duplicates: int
+    merges: int
+    ghosts: int
+
+    def row(self, trial: str) -> str:
+        share = self.exactly_one / self.objects if self.objects else 0.0
+        return (f"{trial:>9}: {self.objects} objects, {self.exactly_one} ({100 * share:.1f} %) as exactly one "
+                f"instance; duplicates {self.duplicates}, merges {self.merges}, ghosts {self.ghosts}")
+
+
+def instance_composition(frame_labels: dict, mask_labels: list[tuple[int, int, int]],
+                         kept: set[int]) -> dict[int, dict[int, int]]:
+    """{instance id: {true object id: pixels}} of the kept instances, from gt's frame_labels of the trial
+    ({stamp: {label: {true id: pixels}}}) and the map's (stamp, label, instance id) rows."""
+    composition: dict[int, dict[int, int]] = {i: defaultdict(int) for i in kept}
+    for stamp, label, instance in mask_labels:
+        if instance in composition:
+            for true_id, pixels in frame_labels.get(str(stamp), {}).get(str(label), {}).items():
+                composition[instance][int(true_id)] += int(pixels)
+    return composition
+
+
+def seen_objects(frame_labels: dict, config: MapConfig) -> set[int]:
+    """True ids of the objects a map can hold: in at least tracking.min_observations frames with a mask of at
+    least min_points pixels (gt frame_labels of a trial)."""
+    frames: dict[int, int] = defaultdict(int)
+    for labels in frame_labels.values():
+        for true_id in {int(t) for parts in labels.values() for t, pixels in parts.items()
+                        if pixels >= config.min_points}:
+            frames[true_id] += 1
+    return {t for t, n in frames.items() if n >= config.tracking.min_observations}
+
+
+def instance_report(composition: dict[int, dict[int, int]], objects: set[int]) -> InstanceReport:
+    """Score a trial's instance composition (instance_composition) over its objects' true ids."""
+    main: dict[int, list[int]] = defaultdict(list)
+    merges = ghosts = 0
+    for instance, parts in composition.items():
+        total = sum(parts.values())
+        ranked = sorted(parts.values(), reverse=True)
+        if not total or ranked[0] < 0.5 * total:
+            ghosts += 1
+            continue
+        if len(ranked) > 1 and ranked[1] >= 0.2 * total:
+            merges += 1
+        main[max(parts, key=parts.get)].append(instance)
+    exactly_one = sum(1 for o in objects if len(main.get(o, [])) == 1)
+    duplicates = sum(max(0, len(instances) - 1) for instances in main.values())
+    return InstanceReport(len(objects), exactly_one, duplicates, merges, ghosts)
+
+
+def tracked_gt(gt: dict, reference: dict[int, dict[int, int]], new: dict[int, dict[int, int]]) -> dict:
+    """gt.json in the instance ids of per-frame maps: each object's id becomes the instance holding most of its
+    pixels in that trial (compositions from instance_composition); an object no instance holds gets id 0 (its
+    match then fails)."""
+    def main_instances(composition: dict[int, dict[int, int]]) -> dict[int, int]:
+        best: dict[int, tuple[int, int]] = {}
+        for instance, parts in composition.items():
+            for true_id, pixels in parts.items():
+                if pixels > best.get(true_id, (0, 0))[0]:
+                    best[true_id] = (pixels, instance)
+        return {true_id: instance for true_id, (_, instance) in best.items()}
+
+    in_reference, in_new = main_instances(reference), main_instances(new)
+    translated = {**gt, "objects": [{**item, "reference_id": in_reference.get(item["reference_id"], 0),
+                                     "new_id": in_new.get(item["new_id"], 0)} for item in gt["objects"]]}
+    for key, ids in (("added", in_new), ("hidden_in_reference", in_new), ("removed", in_reference),
+                     ("hidden_in_new", in_reference)):
+        translated[key] = sorted({ids[i] for i in gt[key] if i in ids})
+    return translated

@@ -15,17 +15,21 @@ import numpy as np
 import open3d as o3d
 
 from byenc_ros.frames import Frame, Observation
+from byenc_ros.mask_tracking import INSTANCE_ID_MODES, MaskTracker, TrackingConfig
 
 OBSERVATIONS_FORMAT = "byenc-observations/1"
 MAP_FORMAT = "byenc-instance-map/1"
 INSTANCES_NAME = "instances.npz"
 MAP_DIR = "map"  # the reference map's folder in a model directory (byenc_ros.scene_model)
 OBSERVATIONS_NAME = "observations.npz"
+MASK_LABELS_NAME = "mask_labels.npz"  # per_frame: which instance each frame's mask label went to
+MASK_LABELS_FORMAT = "byenc-mask-labels/1"
 
 
 @dataclass(frozen=True)
 class MapConfig:
-    """Back-projection and fusion parameters."""
+    """Back-projection and fusion parameters. instance_ids: "consistent" (mask ids are the same object through
+    the trial) or "per_frame" (a per-frame segmenter's labels, associated by byenc_ros.mask_tracking)."""
 
     min_points: int = 50
     depth_min_m: float = 0.1
@@ -36,6 +40,12 @@ class MapConfig:
     keep_observations: bool = True
     colour_constancy: bool = True
     grey_level: float = 0.4
+    instance_ids: str = "consistent"
+    tracking: TrackingConfig = TrackingConfig()
+
+    def __post_init__(self) -> None:
+        if self.instance_ids not in INSTANCE_ID_MODES:
+            raise ValueError(f"instance_ids '{self.instance_ids}' is not one of {', '.join(INSTANCE_ID_MODES)}")
 
 
 def backproject_masks(frame: Frame, config: MapConfig) -> dict[int, np.ndarray]:
@@ -83,6 +93,10 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
 class InstanceMap:
     """World-frame instance clouds fused from masks, with the partial observations behind them.
 
+    With per_frame instance ids, each frame's masks are first given trial-consistent ids by a MaskTracker;
+    instances it merges are merged in the map (`merged_ids`, stored observations relabelled) and ghosts (seen in
+    fewer than `tracking.min_observations` frames) are left out of `instance_ids`, the clouds and `observations`.
+
     With colour_constancy, observation colours are white-balanced by a running grey-world estimate
     (mean RGB of all frames so far), so exposure and white-balance changes between trials cancel;
     fused instance clouds keep the raw colours. Observation colours stay on the 8-bit grid (k / 255), so
@@ -95,9 +109,23 @@ class InstanceMap:
         self._pending: dict[int, list[np.ndarray]] = {}
         self._pending_points: dict[int, int] = {}
         self.observation_counts: dict[int, int] = {}
-        self.observations: list[Observation] = []
+        self._observations: list[Observation] = []
         self.frames_integrated = 0
         self._colour_sum = np.zeros(3)
+        self.tracker = MaskTracker(config.tracking) if config.instance_ids == "per_frame" else None
+        self.mask_labels: list[tuple[int, int, int]] = []  # per_frame: (stamp, frame label, instance id as given)
+        self.last_merges: dict[int, int] = {}  # instances merged by the last integrate: {old id: surviving id}
+
+    @property
+    def observations(self) -> list[Observation]:
+        """The partial observations kept so far, of the instances in `instance_ids`."""
+        kept = set(self.instance_ids)
+        return [o for o in self._observations if o.instance_id in kept]
+
+    @property
+    def merged_ids(self) -> dict[int, int]:
+        """{merged-away id: surviving id} (per_frame; empty otherwise)."""
+        return {} if self.tracker is None else self.tracker.merges()
 
     def _colour_gain(self, frame: Frame) -> np.ndarray:
         """Per-channel gain that maps the running grey-world illuminant to grey_level."""
@@ -110,7 +138,10 @@ class InstanceMap:
         R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
         gain = self._colour_gain(frame) if self.config.colour_constancy else np.ones(3, np.float32)
         observations = []
-        for instance_id, points in backproject_masks(frame, self.config).items():
+        masks = backproject_masks(frame, self.config)
+        if self.tracker is not None:
+            masks = self._tracked(masks, frame.stamp_ns, R, t)
+        for instance_id, points in masks.items():
             world = points[:, :3].astype(np.float64) @ R.T + t
             mean = points[:, :3].mean(axis=0)
             colour = np.rint(np.minimum(points[:, 3:] * gain, 1.0) * 255) / 255  # 8 bit, as in a PointCloud2 rgb
@@ -120,9 +151,36 @@ class InstanceMap:
             self._add_points(instance_id, np.hstack([world, points[:, 3:]]).astype(np.float32))
             self.observation_counts[instance_id] = self.observation_counts.get(instance_id, 0) + 1
         if self.config.keep_observations:
-            self.observations.extend(observations)
+            self._observations.extend(observations)
         self.frames_integrated += 1
         return observations
+
+    def _tracked(self, masks: dict[int, np.ndarray], stamp_ns: int, R: np.ndarray, t: np.ndarray
+                 ) -> dict[int, np.ndarray]:
+        """A frame's masks by frame label -> by tracked instance id (split halves joined), merges applied."""
+        assert self.tracker is not None
+        before = self.tracker.merges()
+        labels = self.tracker.assign({label: points[:, :3].astype(np.float64) @ R.T + t
+                                      for label, points in masks.items()})
+        self.mask_labels.extend((stamp_ns, label, instance) for label, instance in labels.items())
+        self.last_merges = {old: new for old, new in self.tracker.merges().items() if old not in before}
+        for old, new in self.last_merges.items():
+            self._merge(old, new)
+        parts: dict[int, list[np.ndarray]] = {}
+        for label, instance in labels.items():
+            parts.setdefault(instance, []).append(masks[label])
+        return {instance: np.vstack(points) for instance, points in parts.items()}
+
+    def _merge(self, old: int, new: int) -> None:
+        """Instance `old` becomes part of `new`: points, observation counts, stored observations."""
+        old_cloud = [self._fused.pop(old)] if old in self._fused else []
+        pending = self._pending.pop(old, []) + old_cloud
+        self._pending.setdefault(new, []).extend(pending)
+        self._pending_points[new] = self._pending_points.get(new, 0) + self._pending_points.pop(old, 0)
+        self.observation_counts[new] = self.observation_counts.get(new, 0) + self.observation_counts.pop(old, 0)
+        for observation in self._observations:
+            if observation.instance_id == old:
+                observation.instance_id = new
 
     def integrate_all(self, frames: Iterable[Frame]) -> InstanceMap:
         """Integrate every frame of an iterable (e.g. a TrialReader); returns self."""
@@ -155,7 +213,11 @@ class InstanceMap:
 
     @property
     def instance_ids(self) -> list[int]:
-        return sorted(set(self._fused) | set(self._pending))
+        """Ids of the instances in the map (per_frame: those seen in at least tracking.min_observations frames)."""
+        ids = set(self._fused) | set(self._pending)
+        if self.tracker is not None:
+            ids = {i for i in ids if self.observation_counts.get(i, 0) >= self.config.tracking.min_observations}
+        return sorted(ids)
 
     def instance_cloud(self, instance_id: int) -> np.ndarray:
         """(N, 6) float32 world XYZ + RGB of one instance, voxel-downsampled.
@@ -184,6 +246,13 @@ class InstanceMap:
             o3d.io.write_point_cloud(str(out_dir / "instances" / f"instance_{instance_id}.ply"), pcd)
         if self.config.keep_observations:
             save_observations(out_dir / OBSERVATIONS_NAME, self.observations)
+        if self.tracker is not None:
+            save_mask_labels(out_dir / MASK_LABELS_NAME, self.resolved_mask_labels())
+
+    def resolved_mask_labels(self) -> list[tuple[int, int, int]]:
+        """(stamp, frame label, instance id now) of every tracked mask (per_frame)."""
+        merges = self.merged_ids
+        return [(stamp, label, merges.get(instance, instance)) for stamp, label, instance in self.mask_labels]
 
     def summary_rows(self) -> list[tuple[int, int, int]]:
         """(instance id, observations, fused points) per instance."""
@@ -225,6 +294,21 @@ def save_observations(path: Path, observations: list[Observation]) -> None:
         stamps_ns=np.asarray([o.stamp_ns for o in observations], np.int64),
         world_centroids=np.asarray([o.world_centroid for o in observations], np.float64).reshape(-1, 3),
     )
+
+
+def save_mask_labels(path: Path, rows: list[tuple[int, int, int]]) -> None:
+    """(stamp, frame label, instance id) rows as a compressed npz."""
+    table = np.asarray(rows, np.int64).reshape(-1, 3)
+    np.savez_compressed(path, format=MASK_LABELS_FORMAT, stamps_ns=table[:, 0], labels=table[:, 1],
+                        instance_ids=table[:, 2])
+
+
+def load_mask_labels(path: Path) -> list[tuple[int, int, int]]:
+    """Inverse of save_mask_labels."""
+    with np.load(path, allow_pickle=False) as data:
+        _check_format(path, data, MASK_LABELS_FORMAT)
+        return [(int(s), int(label), int(i)) for s, label, i in zip(data["stamps_ns"], data["labels"],
+                                                                     data["instance_ids"], strict=True)]
 
 
 def load_observations(path: Path) -> list[Observation]:

@@ -44,6 +44,8 @@
     depth_max_m: 6.0
     # voxel size of the fused instance clouds [m] (range [0.001, 1.0])
     voxel_size_m: 0.01
+    # consistent: a mask id is one object through the trial; per_frame: a per-frame segmenter's labels, associated in 3D (one of: consistent, per_frame)
+    instance_ids: "consistent"
     # seconds between instance map updates (only when the map changed) (range [0.01, 3600.0])
     instance_map_period_s: 1.0
     # frame id of the instance map (the frame of the camera poses)

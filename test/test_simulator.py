@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
 import json
-from dataclasses import replace
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +15,7 @@ from scipy import ndimage
 from byenc_ros.bag_io import TrialReader
 from byenc_ros.cli.simulate import main as simulate_main
 from byenc_ros.evaluation import GT_FORMAT
+from byenc_ros.frames import Frame
 from byenc_ros.sim.scene import (
     PALETTE,
     RANDOM_URDF_COUNT,
@@ -29,6 +32,7 @@ from byenc_ros.sim.simulator import (
     TRIALS,
     Realism,
     SceneSimulator,
+    Segmenter,
     SimConfig,
     body_motion,
     simulate,
@@ -318,3 +322,187 @@ def test_cli_writes_trials_and_refuses_to_overwrite(tmp_path: Path,
     assert "reference: 3 frames" in printed and "gt.json" in printed
     assert sum(1 for _ in TrialReader(tmp_path / "cli" / "new")) == 3
     assert simulate_main(args) == 2
+
+
+SEGMENTER_SEED = 7
+SEGMENTER_SCENE = {"frames": 30, "width": 160, "height": 120, "num_objects": 12}
+SEGMENTERS = {
+    "plain": None,
+    "default": Segmenter(),
+    "per_frame_ids": Segmenter(per_frame_ids=True),
+    "missed": Segmenter(missed_masks=0.3),
+    "split": Segmenter(split_masks=0.5),
+    "merge": Segmenter(merge_masks=0.5),
+    "all": Segmenter(per_frame_ids=True, missed_masks=0.2, split_masks=0.3, merge_masks=0.5),
+}
+
+
+@dataclass(frozen=True)
+class SegmentedRun:
+    """A simulated trial pair (same seed and scene for every segmenter model) read back from disk."""
+
+    path: Path
+    gt: dict
+    frames: dict[str, list[Frame]]
+
+    def labels(self, trial: str, frame: Frame) -> dict[int, dict[int, int]]:
+        """gt.json frame_labels of one frame: label -> true id -> pixels."""
+        record = self.gt["frame_labels"][trial][str(frame.stamp_ns)]
+        return {int(label): {int(i): n for i, n in parts.items()} for label, parts in record.items()}
+
+
+@pytest.fixture(scope="module")
+def segmented(tmp_path_factory: pytest.TempPathFactory) -> Callable[[str], SegmentedRun]:
+    """Name in SEGMENTERS -> its run, simulated once per module."""
+    runs: dict[str, SegmentedRun] = {}
+
+    def run(name: str) -> SegmentedRun:
+        if name not in runs:
+            out = tmp_path_factory.mktemp("segmenter") / name
+            simulate(out, SEGMENTER_SEED, segmenter=SEGMENTERS[name], **SEGMENTER_SCENE)
+            runs[name] = SegmentedRun(out, json.loads((out / "gt.json").read_text()),
+                                      {trial: list(TrialReader(out / trial)) for trial in TRIALS})
+        return runs[name]
+
+    return run
+
+
+def mask_pixels(instances: np.ndarray) -> dict[int, int]:
+    ids, counts = np.unique(instances[instances > 0], return_counts=True)
+    return dict(zip(ids.tolist(), counts.tolist(), strict=True))
+
+
+def frame_pairs(plain: SegmentedRun, other: SegmentedRun) -> Iterator[tuple[str, Frame, Frame]]:
+    """(trial, frame without the segmenter model, same frame with it) over both trials."""
+    for trial in TRIALS:
+        assert len(plain.frames[trial]) == len(other.frames[trial]) == SEGMENTER_SCENE["frames"]
+        for truth, seen in zip(plain.frames[trial], other.frames[trial], strict=True):
+            assert truth.stamp_ns == seen.stamp_ns
+            yield trial, truth, seen
+
+
+def test_segmenter_per_frame_ids_change_labels_but_frame_labels_name_the_true_masks(
+        segmented: Callable[[str], SegmentedRun]) -> None:
+    plain, relabelled = segmented("plain"), segmented("per_frame_ids")
+    label_of: dict[str, list[dict[int, int]]] = {trial: [] for trial in TRIALS}  # per frame: true id -> label
+    for trial, truth, seen in frame_pairs(plain, relabelled):
+        labels = relabelled.labels(trial, seen)
+        assert mask_pixels(seen.instances) == {label: sum(parts.values()) for label, parts in labels.items()}
+        assert all(len(parts) == 1 for parts in labels.values())
+        for label, parts in labels.items():
+            (true_id, count), = parts.items()
+            np.testing.assert_array_equal(seen.instances == label, truth.instances == true_id)
+            assert count == int((truth.instances == true_id).sum())
+        label_of[trial].append({next(iter(parts)): label for label, parts in labels.items()})
+        assert set(label_of[trial][-1]) == set(mask_pixels(truth.instances))
+    changed = [previous[i] != current[i] for trial in TRIALS
+               for previous, current in itertools.pairwise(label_of[trial]) for i in previous.keys() & current]
+    assert len(changed) > 200 and np.mean(changed) > 0.95
+
+
+def test_segmenter_keeps_rgb_depth_poses_and_objects(segmented: Callable[[str], SegmentedRun]) -> None:
+    plain, default, everything = segmented("plain"), segmented("default"), segmented("all")
+    for trial, truth, seen in frame_pairs(plain, everything):
+        for name in ("rgb", "depth_m", "K", "T_world_cam"):
+            np.testing.assert_array_equal(getattr(seen, name), getattr(truth, name))
+        labels = everything.labels(trial, seen)
+        assert set(mask_pixels(seen.instances)) == set(labels)
+        for label, parts in labels.items():  # what each label covers in the true mask image
+            assert mask_pixels(np.where(seen.instances == label, truth.instances, 0)) == parts
+    assert any(not np.array_equal(seen.instances, truth.instances) for _, truth, seen in frame_pairs(plain, everything))
+    assert everything.gt["segmenter"] == {"per_frame_ids": True, "missed_masks": 0.2, "split_masks": 0.3,
+                                          "merge_masks": 0.5}
+    assert {key: value for key, value in everything.gt.items() if key not in ("segmenter", "frame_labels")} == plain.gt
+    assert "segmenter" not in plain.gt and "frame_labels" not in plain.gt
+    files = sorted(p.relative_to(plain.path) for p in plain.path.rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(default.path) for p in default.path.rglob("*") if p.is_file())
+    assert all((plain.path / f).read_bytes() == (default.path / f).read_bytes() for f in files)
+
+
+def test_segmenter_misses_masks_at_its_rate(segmented: Callable[[str], SegmentedRun]) -> None:
+    plain, missing = segmented("plain"), segmented("missed")
+    masks = missed = 0
+    for trial, truth, seen in frame_pairs(plain, missing):
+        labels = missing.labels(trial, seen)
+        true_pixels = mask_pixels(truth.instances)
+        assert labels == {label: {label: true_pixels[label]} for label in labels}  # kept masks are untouched
+        assert mask_pixels(seen.instances) == {label: true_pixels[label] for label in labels}
+        masks += len(true_pixels)
+        missed += len(true_pixels.keys() - labels.keys())
+    assert masks > 300
+    assert missed / masks == pytest.approx(0.3, abs=0.07)
+
+
+def test_segmenter_splits_masks_in_two(segmented: Callable[[str], SegmentedRun]) -> None:
+    plain, split = segmented("plain"), segmented("split")
+    with SceneSimulator(SimConfig(SEGMENTER_SEED, **SEGMENTER_SCENE)) as simulator:
+        largest_id = {trial: max(simulator.instance_ids[trial].values()) for trial in TRIALS}
+    halves = splittable = 0
+    for trial, truth, seen in frame_pairs(plain, split):
+        labels = split.labels(trial, seen)
+        assert all(len(parts) == 1 for parts in labels.values())
+        labels_of: dict[int, list[int]] = {}
+        for label, parts in labels.items():
+            labels_of.setdefault(next(iter(parts)), []).append(label)
+        true_pixels = mask_pixels(truth.instances)
+        assert set(labels_of) == set(true_pixels)
+        for true_id, own in labels_of.items():
+            assert len(own) in (1, 2) and true_id in own
+            assert all(largest_id[trial] < label <= 65535 for label in own if label != true_id)
+            np.testing.assert_array_equal(np.isin(seen.instances, own), truth.instances == true_id)
+            assert sum(labels[label][true_id] for label in own) == true_pixels[true_id]
+            if true_pixels[true_id] > 1:
+                splittable += 1
+                halves += len(own) == 2
+            else:
+                assert len(own) == 1
+    assert splittable > 300
+    assert halves / splittable == pytest.approx(0.5, abs=0.07)
+
+
+def touching(instances: np.ndarray, first: int, second: int) -> bool:
+    """Whether two masks have 4-neighbouring pixels."""
+    return bool((ndimage.binary_dilation(instances == first) & (instances == second)).any())
+
+
+def test_segmenter_merges_touching_masks(segmented: Callable[[str], SegmentedRun]) -> None:
+    plain, merged = segmented("plain"), segmented("merge")
+    merges = touching_pairs = 0
+    for trial, truth, seen in frame_pairs(plain, merged):
+        labels = merged.labels(trial, seen)
+        true_pixels = mask_pixels(truth.instances)
+        true_ids = [i for parts in labels.values() for i in parts]
+        assert sorted(true_ids) == sorted(true_pixels)  # nothing lost, each mask in one label
+        for label, parts in labels.items():
+            assert len(parts) in (1, 2) and label in parts and parts == {i: true_pixels[i] for i in parts}
+            np.testing.assert_array_equal(seen.instances == label, np.isin(truth.instances, list(parts)))
+            if len(parts) == 2:
+                assert touching(truth.instances, *parts)
+                merges += 1
+        touching_pairs += sum(touching(truth.instances, a, b) for a, b in itertools.combinations(true_pixels, 2))
+    assert merges >= 10 and 0.25 * touching_pairs <= merges <= 0.5 * touching_pairs + 5
+
+
+@pytest.mark.parametrize("name", ["missed_masks", "split_masks", "merge_masks"])
+@pytest.mark.parametrize("value", [-0.1, 1.5, float("nan")])
+def test_segmenter_rejects_invalid_probabilities(name: str, value: float) -> None:
+    with pytest.raises(ValueError, match=name):
+        Segmenter(**{name: value})
+
+
+def test_cli_segmenter_flags_reach_gt_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["--out", str(tmp_path / "cli"), "--seed", "1", "--frames", "3", "--width", "96", "--height", "72",
+            "--objects", "6", "--easy", "--no-progress"]
+    assert simulate_main([*args, "--per-frame-ids", "--missed-masks", "0.1", "--split-masks", "0.2",
+                          "--merge-masks", "0.4"]) == 0
+    gt = json.loads((tmp_path / "cli" / "gt.json").read_text())
+    assert gt["segmenter"] == {"per_frame_ids": True, "missed_masks": 0.1, "split_masks": 0.2, "merge_masks": 0.4}
+    for trial in TRIALS:
+        frames = list(TrialReader(tmp_path / "cli" / trial))
+        assert set(gt["frame_labels"][trial]) == {str(frame.stamp_ns) for frame in frames}
+        for frame in frames:
+            assert {int(label) for label in gt["frame_labels"][trial][str(frame.stamp_ns)]} == \
+                set(mask_pixels(frame.instances))
+    capsys.readouterr()
+    assert simulate_main([*args[:1], str(tmp_path / "bad"), *args[2:], "--split-masks", "2"]) == 2
+    assert "split_masks" in capsys.readouterr().err

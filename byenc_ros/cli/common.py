@@ -9,6 +9,7 @@ from pathlib import Path
 from byenc_ros.bag_io import WORLD_FRAME, TrialReader, TrialTopics
 from byenc_ros.frame_assembly import POSE_SOURCES, PoseSourceConfig
 from byenc_ros.mapping import MapConfig
+from byenc_ros.mask_tracking import INSTANCE_ID_MODES
 
 
 def configure_logging(verbose: bool = False) -> None:
@@ -33,6 +34,9 @@ def add_trial_arguments(parser: argparse.ArgumentParser) -> None:
                                                           "colour image's frame_id)")
     group.add_argument("--camera-in-base", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
                        help="odometry: the camera frame in the odometry's child frame (default: from /tf_static)")
+    group.add_argument("--instance-ids", choices=INSTANCE_ID_MODES, default=map_defaults.instance_ids,
+                       help="consistent (default): a mask id is one object through the trial (a tracker, the "
+                            "simulator); per_frame: a per-frame segmenter's labels, associated in 3D")
     group.add_argument("--slop", type=float, default=0.02, help="approximate-time sync slop [s] (default 0.02)")
     group.add_argument("--min-points", type=int, default=map_defaults.min_points,
                        help=f"minimum valid points of a mask observation (default {map_defaults.min_points})")
@@ -57,4 +61,5 @@ def reader_from_args(parser: argparse.ArgumentParser, args: argparse.Namespace, 
 
 
 def map_config_from_args(args: argparse.Namespace) -> MapConfig:
-    return MapConfig(min_points=args.min_points, depth_min_m=args.depth_min, depth_max_m=args.depth_max)
+    return MapConfig(min_points=args.min_points, depth_min_m=args.depth_min, depth_max_m=args.depth_max,
+                     instance_ids=args.instance_ids)

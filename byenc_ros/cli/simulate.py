@@ -44,6 +44,7 @@ def main(argv: list[str] | None = None) -> int:
             DEFAULT_REMOVED,
             TRIALS,
             Realism,
+            Segmenter,
             simulate,
         )
     except ModuleNotFoundError as error:  # pybullet and pillow are the optional "sim" extra
@@ -78,6 +79,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mask-format", choices=("raw", "png"), default="raw",
                         help="instance masks as Image (raw, default) or png CompressedImage on <topic>/compressed")
     parser.add_argument("--easy", action="store_true", help="turn every realism option off")
+    segmenter_group = parser.add_argument_group(
+        "segmenter model", "masks as a per-frame segmenter gives them (applied in this order: merge, split, miss, "
+        "relabel); with any of these options gt.json has frame_labels (trial -> stamp_ns -> label -> true id -> "
+        "pixels) and segmenter")
+    segmenter_group.add_argument("--merge-masks", type=float, default=0.0, metavar="P",
+                                 help="probability that two touching masks are merged in a frame (default 0)")
+    segmenter_group.add_argument("--split-masks", type=float, default=0.0, metavar="P",
+                                 help="probability that a mask is split in two in a frame (default 0)")
+    segmenter_group.add_argument("--missed-masks", type=float, default=0.0, metavar="P",
+                                 help="probability that a mask is missed in a frame (default 0)")
+    segmenter_group.add_argument("--per-frame-ids", action="store_true",
+                                 help="fresh random mask labels in every frame, unrelated between frames")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     for name, meaning in REALISM_FLAGS.items():
         parser.add_argument(f"--no-{name.replace('_', '-')}", dest=name, action="store_false", help=meaning)
@@ -92,12 +105,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"simulate: seed {args.seed}, {args.width}x{args.height}, {args.frames} frames per trial "
           f"-> {args.out}")
     try:
+        segmenter = Segmenter(per_frame_ids=args.per_frame_ids, missed_masks=args.missed_masks,
+                              split_masks=args.split_masks, merge_masks=args.merge_masks)
         report = simulate(args.out, args.seed, frames=args.frames, width=args.width, height=args.height,
                           move_fraction=args.move_fraction, add=args.add, remove=args.remove,
                           depth_noise=args.depth_noise, realism=realism, num_objects=args.objects,
                           progress=not args.no_progress,
                           trial_format=TrialFormat(args.pose_source, args.color_format, args.depth_format,
-                                                   args.mask_format))
+                                                   args.mask_format),
+                          segmenter=segmenter)
     except ValueError as error:
         print(f"simulate: {error}", file=sys.stderr)
         return 2

@@ -21,6 +21,7 @@ from byenc_ros.frame_assembly import IMAGE_KEYS, MESSAGE_TYPES, FrameAssembler, 
 from byenc_ros.frames import Frame
 from byenc_ros.live import frame_problems
 from byenc_ros.mapping import INSTANCES_NAME, MAP_DIR, InstanceMap, MapConfig, load_instance_clouds
+from byenc_ros.mask_tracking import INSTANCE_ID_MODES
 from byenc_ros.nodes.common import (
     QOS_DEPTH_RANGE,
     WARNING_PERIOD_PARAMETER,
@@ -80,6 +81,9 @@ PARAMETERS: ParameterTable = {
     "depth_min_m": ParameterSpec(_MAP.depth_min_m, "nearest depth used [m]", (0.0, 100.0)),
     "depth_max_m": ParameterSpec(_MAP.depth_max_m, "farthest depth used [m]", (0.0, 100.0)),
     "voxel_size_m": ParameterSpec(_MAP.voxel_size_m, "voxel size of the fused instance clouds [m]", (0.001, 1.0)),
+    "instance_ids": ParameterSpec(_MAP.instance_ids, "consistent: a mask id is one object through the trial; "
+                                                     "per_frame: a per-frame segmenter's labels, associated in 3D",
+                                  choices=INSTANCE_ID_MODES),
     "instance_map_period_s": ParameterSpec(1.0, "seconds between instance map updates (only when the map "
                                                 "changed)", (0.01, 3600.0)),
     "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the instance map (the frame of the camera poses)"),
@@ -107,7 +111,7 @@ class MapperNode(Node):
         self.assembler = FrameAssembler(poses, int(round(p.sync_slop_s * 1e9)), p.sync_queue_size)
         self.instance_map = InstanceMap(MapConfig(min_points=p.min_points, depth_min_m=p.depth_min_m,
                                                   depth_max_m=p.depth_max_m, voxel_size_m=p.voxel_size_m,
-                                                  keep_observations=False))
+                                                  instance_ids=p.instance_ids, keep_observations=False))
         # odometry live: the extrinsic is camera_in_base (/tf_static needs tf2_msgs, not installable here)
         keys = poses.synchronised_keys + (("odometry",) if p.pose_source == "odometry" else ())
         self.topics = {key: getattr(p, f"{key}_topic") for key in keys}

@@ -5,7 +5,9 @@ objects; every frame gives RGB, metric depth, an instance mask, the pinhole K an
 optical frame (x right, y down, z forward) in the world. Between the trials a fraction of the objects
 moves, some are added or removed, and the camera follows a new trajectory. Realism options (each can
 be turned off): household palette colours, near-duplicate groups, a lighting and exposure/white
-balance change between the trials, depth noise growing with distance, jittered mask borders.
+balance change between the trials, depth noise growing with distance, jittered mask borders. A segmenter
+model (off by default) turns the instance image into what a per-frame segmenter gives: masks merged, split or
+missed now and then, labels that change from frame to frame; gt.json then records each label's true ids.
 
 Rendering uses pybullet's TinyRenderer in DIRECT mode (CPU, no display), one client per simulator.
 gt.json positions are centres of each object's world-axis-aligned visual bounding box.
@@ -18,7 +20,7 @@ import math
 import tempfile
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +71,29 @@ class Realism:
 
 
 @dataclass(frozen=True)
+class Segmenter:
+    """Per-frame segmenter model applied to each frame's instance image, in this order: touching masks merged in
+    pairs, masks split along a line through their centroid, masks missed (probabilities per mask and frame), then,
+    with per_frame_ids, every label replaced by a fresh random one each frame."""
+
+    per_frame_ids: bool = False
+    missed_masks: float = 0.0
+    split_masks: float = 0.0
+    merge_masks: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("missed_masks", "split_masks", "merge_masks"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"segmenter {name} must be a probability in [0, 1], got {value}")
+
+    @property
+    def active(self) -> bool:
+        """Whether the model changes anything (else the instance image keeps the trial-consistent ids)."""
+        return self.per_frame_ids or self.missed_masks > 0 or self.split_masks > 0 or self.merge_masks > 0
+
+
+@dataclass(frozen=True)
 class SimConfig:
     """Everything that defines a simulated trial pair; equal configs give identical output."""
 
@@ -82,6 +107,7 @@ class SimConfig:
     depth_noise: float = DEFAULT_DEPTH_NOISE_M
     num_objects: int | None = None  # None: 15-30 drawn from the seed
     realism: Realism = field(default_factory=Realism)
+    segmenter: Segmenter = field(default_factory=Segmenter)
 
 
 @dataclass(frozen=True)
@@ -192,6 +218,77 @@ def jitter_mask_borders(labels: np.ndarray, rng: np.random.Generator, mean_px: f
     return out
 
 
+def touching_pairs(ids: np.ndarray) -> list[tuple[int, int]]:
+    """Sorted pairs (a < b) of nonzero ids whose masks have 4-neighbouring pixels."""
+    codes = []
+    for first, second in ((ids[:, :-1], ids[:, 1:]), (ids[:-1, :], ids[1:, :])):
+        touching = (first != second) & (first > 0) & (second > 0)
+        low = np.minimum(first[touching], second[touching]).astype(np.int64)
+        high = np.maximum(first[touching], second[touching]).astype(np.int64)
+        codes.append(low * (MAX_INSTANCE_ID + 1) + high)
+    return [(int(code) // (MAX_INSTANCE_ID + 1), int(code) % (MAX_INSTANCE_ID + 1))
+            for code in np.unique(np.concatenate(codes))]
+
+
+def spare_ids(used: set[int]) -> Iterator[int]:
+    """Ids in 1..MAX_INSTANCE_ID not in used: those above the largest used id first, then the gaps below it."""
+    top = max(used, default=0)
+    yield from range(top + 1, MAX_INSTANCE_ID + 1)
+    yield from (i for i in range(1, top) if i not in used)
+
+
+def pixel_counts(ids: np.ndarray) -> dict[int, int]:
+    """Nonzero id -> its number of pixels."""
+    present, counts = np.unique(ids[ids > 0], return_counts=True)
+    return {int(i): int(n) for i, n in zip(present, counts, strict=True)}
+
+
+def apply_segmenter(ids: np.ndarray, segmenter: Segmenter, rng: np.random.Generator,
+                    trial_ids: set[int]) -> tuple[np.ndarray, dict[int, dict[int, int]]]:
+    """A segmenter's view of a trial-consistent id image: (label image, label -> true id -> pixels).
+
+    Merge: each touching pair of masks joins under the first id with probability merge_masks, a mask merging
+    at most once. Split: each mask is cut in two with probability split_masks along a random line through its
+    pixel centroid, one part taking a spare id (not in trial_ids). Miss: each mask is dropped with probability
+    missed_masks. With per_frame_ids, the labels left are replaced by random distinct ones in 1..65535.
+    """
+    labels = ids.copy()
+    parts = {label: {label: count} for label, count in pixel_counts(ids).items()}
+    if segmenter.merge_masks > 0:
+        merged: set[int] = set()
+        for first, second in touching_pairs(ids):
+            if first in merged or second in merged or rng.random() >= segmenter.merge_masks:
+                continue
+            labels[labels == second] = first
+            parts[first] |= parts.pop(second)
+            merged.update((first, second))
+    if segmenter.split_masks > 0:
+        spare = spare_ids(trial_ids)
+        for label in list(parts):
+            if rng.random() >= segmenter.split_masks:
+                continue
+            v, u = np.nonzero(labels == label)
+            angle = rng.uniform(0.0, math.pi)
+            side = (u - u.mean()) * math.cos(angle) + (v - v.mean()) * math.sin(angle) > 0
+            if side.all() or not side.any():
+                continue
+            half = next(spare)
+            labels[v[side], u[side]] = half
+            parts[label], parts[half] = pixel_counts(ids[v[~side], u[~side]]), pixel_counts(ids[v[side], u[side]])
+    if segmenter.missed_masks > 0:
+        for label in list(parts):
+            if rng.random() < segmenter.missed_masks:
+                labels[labels == label] = 0
+                del parts[label]
+    if segmenter.per_frame_ids and parts:
+        fresh = (rng.choice(MAX_INSTANCE_ID, size=len(parts), replace=False) + 1).astype(labels.dtype)
+        table = np.zeros(MAX_INSTANCE_ID + 1, labels.dtype)
+        table[list(parts)] = fresh
+        labels = table[labels]
+        parts = {int(new): parts[old] for old, new in zip(list(parts), fresh, strict=True)}
+    return labels, parts
+
+
 def greyscale_texture(source: Path, target: Path) -> None:
     """Save a texture's luminance, normalised to a bright mean, so colour comes from the object colour."""
     image = Image.open(source).convert("L")
@@ -214,7 +311,8 @@ class SceneSimulator:
     """One scene in its own pybullet DIRECT client; renders each trial as a stream of Frames.
 
     `frames(trial)` re-creates the trial's objects and is reproducible (noise streams restart).
-    `ground_truth()` needs both trials fully rendered.
+    `ground_truth()` needs both trials fully rendered. With the segmenter model active, `frame_labels` holds
+    what it made of each frame: trial -> stamp -> output label -> true (trial-consistent) id -> pixels.
     """
 
     def __init__(self, config: SimConfig):
@@ -238,6 +336,7 @@ class SceneSimulator:
         self.projection = pybullet.computeProjectionMatrixFOV(VERTICAL_FOV_DEG, config.width / config.height,
                                                               NEAR_M, FAR_M)
         self.stats: dict[str, TrialStats] = {}
+        self.frame_labels: dict[str, dict[int, dict[int, dict[int, int]]]] = {}
         self._texture_dir = tempfile.TemporaryDirectory(prefix="byenc_sim_")
         self.client = pybullet.connect(pybullet.DIRECT)
         self._textures: dict[str, int] = {}
@@ -344,6 +443,10 @@ class SceneSimulator:
             id_of_label[index + 1] = self.instance_ids[trial][index]
         stats = TrialStats()
         self.stats.pop(trial, None)
+        segmenter = config.segmenter
+        segmenter_rng = np.random.default_rng(np.random.SeedSequence(config.seed, spawn_key=(11, TRIALS.index(trial))))
+        trial_ids = set(self.instance_ids[trial].values())
+        records = self.frame_labels[trial] = {}
         gain = np.asarray(light.gain, np.float32)
         for frame_index, T_world_cam in enumerate(self.trajectories[trial]):
             _, _, rgba, depth_buffer, segmentation = pybullet.getCameraImage(
@@ -365,8 +468,11 @@ class SceneSimulator:
             if realism.mask_noise:
                 labels = jitter_mask_borders(labels, mask_rng)
             self._count(stats, labels, present, centres, T_world_cam)
-            yield Frame(self.stamp_ns(trial, frame_index), np.clip(rgb + 0.5, 0, 255).astype(np.uint8), depth,
-                        id_of_label[labels], self.K.copy(), T_world_cam.copy())
+            instances, stamp = id_of_label[labels], self.stamp_ns(trial, frame_index)
+            if segmenter.active:
+                instances, records[stamp] = apply_segmenter(instances, segmenter, segmenter_rng, trial_ids)
+            yield Frame(stamp, np.clip(rgb + 0.5, 0, 255).astype(np.uint8), depth, instances, self.K.copy(),
+                        T_world_cam.copy())
         self.stats[trial] = stats
 
     def _count(self, stats: TrialStats, labels: np.ndarray, present: list[int], centres: np.ndarray,
@@ -406,7 +512,9 @@ class SceneSimulator:
         (new ids of objects added in the new trial), `removed` (reference ids of objects taken away),
         `hidden_in_reference` / `hidden_in_new` (objects in both trials that one trajectory never shows:
         new ids seen only in the new trial / reference ids seen only in the reference trial). Every id with
-        a mask of >= MIN_SEEN_PIXELS is in exactly one place."""
+        a mask of >= MIN_SEEN_PIXELS is in exactly one place (visibility counts the true masks, before the
+        segmenter model). With the segmenter model active, `segmenter` holds its options and `frame_labels`
+        what each output label is made of: trial -> stamp_ns -> label -> true id -> pixels (keys as strings)."""
         missing = [t for t in TRIALS if t not in self.stats or self.stats[t].frames != self.config.frames]
         if missing:
             raise RuntimeError(f"render the trials {missing} fully before asking for ground truth")
@@ -431,7 +539,7 @@ class SceneSimulator:
         both = seen["reference"] & seen["new"]
         only_new, only_reference = seen["new"] - both, seen["reference"] - both
         new_ids, reference_ids = self.instance_ids["new"], self.instance_ids["reference"]
-        return {
+        gt = {
             "format": GT_FORMAT,
             "scene_seed": self.config.seed,
             "objects": objects,
@@ -440,6 +548,14 @@ class SceneSimulator:
             "hidden_in_reference": sorted(new_ids[i] for i in only_new - self.scene.added),
             "hidden_in_new": sorted(reference_ids[i] for i in only_reference - self.scene.removed),
         }
+        if self.config.segmenter.active:
+            gt["segmenter"] = asdict(self.config.segmenter)
+            gt["frame_labels"] = {
+                trial: {str(stamp): {str(label): {str(true_id): count for true_id, count in sorted(parts.items())}
+                                     for label, parts in sorted(labels.items())}
+                        for stamp, labels in self.frame_labels[trial].items()}
+                for trial in TRIALS}
+        return gt
 
 
 @dataclass(frozen=True)
@@ -481,11 +597,13 @@ def simulate(out_dir: Path, seed: int, *, frames: int = 300, width: int = 640, h
              move_fraction: float = 0.5, add: int = DEFAULT_ADDED, remove: int = DEFAULT_REMOVED,
              depth_noise: float = DEFAULT_DEPTH_NOISE_M, realism: Realism | None = None,
              num_objects: int | None = None, progress: bool = False,
-             trial_format: TrialFormat = TrialFormat()) -> SimulationReport:
+             trial_format: TrialFormat = TrialFormat(), segmenter: Segmenter | None = None) -> SimulationReport:
     """Write out_dir/reference/ and out_dir/new/ trial bags (recorded as trial_format says) and out_dir/gt.json
-    (see SceneSimulator.ground_truth); with progress, a progress bar per trial on stderr."""
+    (see SceneSimulator.ground_truth); masks as the segmenter model makes them (default: none, true masks);
+    with progress, a progress bar per trial on stderr."""
     config = SimConfig(seed, frames, width, height, move_fraction, add, remove, depth_noise, num_objects,
-                       realism if realism is not None else Realism())
+                       realism if realism is not None else Realism(),
+                       segmenter if segmenter is not None else Segmenter())
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     reports = []
