@@ -146,6 +146,14 @@ class AssociationState:
         self._observations[new_id] = self._observations.get(new_id, 0) + self._observations.pop(old_id)
         self._distances.setdefault(new_id, []).extend(self._distances.pop(old_id, []))
 
+    def tracked(self, merges: Mapping[int, int], kept: Collection[int]) -> AssociationState:
+        """A copy with each merged-away instance's tallies counted as its survivor's, holding only the kept
+        instances (a per-frame map's merges and ghosts, byenc_ros.mask_tracking)."""
+        merged = self.restricted(self._counts)
+        for old, new in merges.items():
+            merged.merge(old, new)
+        return merged.restricted(kept)
+
     def restricted(self, new_ids: Collection[int]) -> AssociationState:
         """A copy holding only the tallies of these new instances."""
         kept = AssociationState(self._reference_ids)

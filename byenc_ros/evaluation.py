@@ -10,7 +10,15 @@ from pathlib import Path
 import numpy as np
 
 from byenc_ros.association import Assignment
-from byenc_ros.mapping import MapConfig
+from byenc_ros.mapping import (
+    INSTANCES_NAME,
+    MAP_DIR,
+    MASK_LABELS_NAME,
+    InstanceMap,
+    MapConfig,
+    load_instance_clouds,
+    load_mask_labels,
+)
 from byenc_ros.open_world import ChangeReport
 
 GT_FORMAT = "byenc-gt/1"
@@ -379,3 +387,18 @@ def tracked_gt(gt: dict, reference: dict[int, dict[int, int]], new: dict[int, di
                      ("hidden_in_new", in_reference)):
         translated[key] = sorted({ids[i] for i in gt[key] if i in ids})
     return translated
+
+
+def per_frame_gt(gt: dict, model_dir: Path, new_map: InstanceMap) -> tuple[dict, dict[str, InstanceReport]]:
+    """gt.json in the instance ids of per-frame maps (the model's reference map and the new trial's), and how
+    each trial's objects came out as instances; ValueError without gt frame_labels."""
+    if "frame_labels" not in gt:
+        raise ValueError("--instance-ids per_frame with --gt needs a gt.json with frame_labels (simulate "
+                         "--per-frame-ids)")
+    reference_map = Path(model_dir) / MAP_DIR
+    reference = instance_composition(gt["frame_labels"]["reference"], load_mask_labels(
+        reference_map / MASK_LABELS_NAME), set(load_instance_clouds(reference_map / INSTANCES_NAME)[0]))
+    new = instance_composition(gt["frame_labels"]["new"], new_map.resolved_mask_labels(), set(new_map.instance_ids))
+    reports = {trial: instance_report(composition, seen_objects(gt["frame_labels"][trial], new_map.config))
+               for trial, composition in (("reference", reference), ("new", new))}
+    return tracked_gt(gt, reference, new), reports

@@ -36,6 +36,7 @@ ASSOCIATIONS_TOPIC = "byenc/associations"
 MARKERS_TOPIC = "byenc/association_markers"
 FINALIZE_SERVICE = "byenc/finalize"
 PLACE_CHECKS_TOPIC = "byenc/place_checks"
+INSTANCE_MERGES_TOPIC = "byenc/instance_merges"
 
 CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "rgb", "instance_id"],
                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u4"],
@@ -43,10 +44,11 @@ CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "rgb", "instance_id"],
 CLOUD_FIELDS = point_fields(CLOUD_DTYPE)  # (name, offset, datatype, count)
 CLOUD_POINT_STEP = CLOUD_DTYPE.itemsize
 
-SCHEMA_NAMES = ("associations", "votes", "place_checks")
+SCHEMA_NAMES = ("associations", "votes", "place_checks", "instance_merges")
 VOTES_SCHEMA = "byenc_ros/votes/1"
 ASSOCIATIONS_SCHEMA = "byenc_ros/associations/1"
 PLACE_CHECKS_SCHEMA = "byenc_ros/place_checks/1"
+INSTANCE_MERGES_SCHEMA = "byenc_ros/instance_merges/1"
 
 
 def pack_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> np.ndarray:
@@ -335,3 +337,19 @@ def parse_place_checks(text: str | bytes) -> PlaceEvidence:
     payload = _load_json(text, "place checks")
     validate(payload, "place_checks")
     return PlaceEvidence.from_payload(payload)
+
+
+def instance_merges_payload(merges: dict[int, int], instances: list[int], stamp_ns: int) -> dict[str, Any]:
+    """The instance merges payload (msg_schemas/instance_merges.schema.json) of a per-frame map."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return {"schema": INSTANCE_MERGES_SCHEMA, "stamp": {"sec": sec, "nanosec": nanosec},
+            "merges": {str(old): int(new) for old, new in sorted(merges.items())},
+            "instances": sorted(int(i) for i in instances)}
+
+
+def parse_instance_merges(text: str | bytes) -> tuple[dict[int, int], set[int]]:
+    """Parse and validate a byenc/instance_merges JSON string -> ({old id: surviving id}, kept instance ids);
+    PayloadError says what is wrong."""
+    payload = _load_json(text, "instance merges")
+    validate(payload, "instance_merges")
+    return {int(old): int(new) for old, new in payload["merges"].items()}, set(payload["instances"])

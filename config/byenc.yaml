@@ -56,6 +56,8 @@
     place_checks_topic: "byenc/place_checks"
     # frame id of the observations when the colour image has none
     camera_frame: "camera_color_optical_frame"
+    # output (instance_ids per_frame): merged and kept instances (JSON), latched, with the instance map
+    instance_merges_topic: "byenc/instance_merges"
     # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
     warning_period_s: 5.0
 
@@ -108,6 +110,8 @@
     moved_threshold_m: 0.1
     # input: the mapper's checks of the reference objects' old places (removed vs unseen)
     place_checks_topic: "byenc/place_checks"
+    # input: a per_frame mapper's merged and kept instances
+    instance_merges_topic: "byenc/instance_merges"
     # frame id of the markers
     world_frame: "map"
     # history depth of the reliable votes subscription (range [1, 1000])

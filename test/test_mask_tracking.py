@@ -94,25 +94,39 @@ def test_votes_of_two_instances_found_to_be_one_object_are_counted_together():
     assert state.restricted([8]).new_ids == () and state.restricted([5]).tally(5) == {1: 3, 2: 3}
 
 
-def test_the_per_frame_id_pipeline_trains_and_matches_objects_well_above_chance(tmp_path: Path,
-                                                                                capsys: pytest.CaptureFixture):
-    simulate(tmp_path / "scene", 13, frames=120, width=240, height=180, num_objects=10, add=0, remove=0,
+@pytest.fixture(scope="module")
+def per_frame_scene(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("per_frame_scene")
+    simulate(out, 13, frames=120, width=240, height=180, num_objects=10, add=0, remove=0,
              segmenter=Segmenter(per_frame_ids=True, missed_masks=0.1, split_masks=0.03, merge_masks=0.03))
-    gt = json.loads((tmp_path / "scene" / "gt.json").read_text())
-    assert gt["segmenter"]["per_frame_ids"] and gt["frame_labels"]["new"]
-    config = tmp_path / "tiny.yaml"
+    return out
+
+
+@pytest.fixture(scope="module")
+def per_frame_model(per_frame_scene: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    work = tmp_path_factory.mktemp("per_frame_model")
+    config = work / "tiny.yaml"
     config.write_text(yaml.safe_dump({"arch": "pointnet", "encoder": {"point_widths": [32, 64, 128],
                                       "global_widths": [64]}, "num_points": 64, "batch_size": 16,
                                       "max_iterations": 30, "val_every": 10, "progress": False, "device": "cpu"}))
-    options = ["--instance-ids", "per_frame", "--no-progress"]
-    assert trainer.main(["--bag", str(tmp_path / "scene" / "reference"), "--out", str(tmp_path / "model"),
-                         "--config", str(config), *options]) == 0
-    assert (tmp_path / "model" / "map" / "mask_labels.npz").exists()
+    assert trainer.main(["--bag", str(per_frame_scene / "reference"), "--out", str(work / "model"), "--config",
+                         str(config), *PER_FRAME]) == 0
+    return work / "model"
+
+
+PER_FRAME = ["--instance-ids", "per_frame", "--no-progress"]
+
+
+def test_the_per_frame_id_pipeline_trains_and_matches_objects_well_above_chance(
+        per_frame_scene: Path, per_frame_model: Path, tmp_path: Path, capsys: pytest.CaptureFixture):
+    gt = json.loads((per_frame_scene / "gt.json").read_text())
+    assert gt["segmenter"]["per_frame_ids"] and gt["frame_labels"]["new"]
+    assert (per_frame_model / "map" / "mask_labels.npz").exists()
     capsys.readouterr()
     report = tmp_path / "report.json"
-    assert evaluate.main(["--model", str(tmp_path / "model"), "--bag", str(tmp_path / "scene" / "new"), "--gt",
-                          str(tmp_path / "scene" / "gt.json"), "--methods", "bye", "--device", "cpu", "--report",
-                          str(report), "--chart", str(tmp_path / "chart.png"), *options]) == 0
+    assert evaluate.main(["--model", str(per_frame_model), "--bag", str(per_frame_scene / "new"), "--gt",
+                          str(per_frame_scene / "gt.json"), "--methods", "bye", "--device", "cpu", "--report",
+                          str(report), "--chart", str(tmp_path / "chart.png"), *PER_FRAME]) == 0
     printed = capsys.readouterr().out
     for trial in ("reference", "new"):  # e.g. "new: 9 objects, 9 (100.0 %) as exactly one instance; ..."
         line = next(line for line in printed.splitlines() if line.strip().startswith(f"{trial}:"))
@@ -120,3 +134,20 @@ def test_the_per_frame_id_pipeline_trains_and_matches_objects_well_above_chance(
         assert objects >= 5 and exactly_one >= 0.8 * objects, line
     scores = json.loads(report.read_text())["PointNet bye"]
     assert scores["total"] >= 5 and scores["correct"] >= 0.6 * scores["total"]  # chance: about 1 / total
+
+
+def test_live_nodes_on_per_frame_masks_give_the_offline_assignment(
+        per_frame_scene: Path, per_frame_model: Path, colcon_install: Path, tmp_path: Path):
+    from test_end_to_end import TUNED, Setup, assignment, run_live
+
+    output = tmp_path / "offline.json"
+    assert evaluate.main(["--model", str(per_frame_model), "--bag", str(per_frame_scene / "new"), "--device", "cpu",
+                          "--output", str(output), *PER_FRAME]) == 0
+    offline = json.loads(output.read_text())
+    setup = Setup("per-frame", ("mapper", "encoder", "association"), (*TUNED, "instance_ids:=per_frame"), offset=67)
+    (tmp_path / "live").mkdir()
+    live = run_live(colcon_install, per_frame_model, per_frame_scene, tmp_path / "live", setup)
+    final = live.records[-1]["payload"]
+    assert final["final"] and final["frames"] == offline["frames"]
+    assert assignment(final) == assignment(offline)
+    assert [o["votes"] for o in final["objects"]] == [o["votes"] for o in offline["objects"]]

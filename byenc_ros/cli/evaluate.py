@@ -16,23 +16,12 @@ from byenc_ros.cli.common import add_trial_arguments, configure_logging, map_con
 from byenc_ros.evaluation import (
     draw_changes_map,
     draw_success_chart,
-    instance_composition,
-    instance_report,
     load_gt,
     open_world_scores,
     open_world_table,
-    seen_objects,
+    per_frame_gt,
     success,
     success_table,
-    tracked_gt,
-)
-from byenc_ros.mapping import (
-    INSTANCES_NAME,
-    MAP_DIR,
-    MASK_LABELS_NAME,
-    InstanceMap,
-    load_instance_clouds,
-    load_mask_labels,
 )
 from byenc_ros.methods import DEFAULT_METHOD, METHODS
 from byenc_ros.novelty import calibrate_novelty
@@ -43,21 +32,6 @@ from byenc_ros.scores import ScoreProviderError
 from byenc_ros.wire import validate
 
 GT_METHODS = ("bye-majority", "bye", "bye+appearance", "appearance")
-
-
-def per_frame_gt(gt: dict, model_dir: Path, new_map: InstanceMap) -> dict:
-    """gt.json in the instance ids of per-frame maps (the model's reference map and the new trial's), after
-    printing how each trial's objects came out as instances; ValueError without gt frame_labels."""
-    if "frame_labels" not in gt:
-        raise ValueError("--instance-ids per_frame with --gt needs a gt.json with frame_labels (simulate "
-                         "--per-frame-ids)")
-    reference_map = model_dir / MAP_DIR
-    reference = instance_composition(gt["frame_labels"]["reference"], load_mask_labels(
-        reference_map / MASK_LABELS_NAME), set(load_instance_clouds(reference_map / INSTANCES_NAME)[0]))
-    new = instance_composition(gt["frame_labels"]["new"], new_map.resolved_mask_labels(), set(new_map.instance_ids))
-    for trial, composition in (("reference", reference), ("new", new)):
-        print(instance_report(composition, seen_objects(gt["frame_labels"][trial], new_map.config)).row(trial))
-    return tracked_gt(gt, reference, new)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -104,7 +78,9 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{model_dir}: the memory bank is too small to calibrate novelty: closed world", file=sys.stderr)
             scored_gt = gt
             if gt is not None and trial.instance_map.tracker is not None:
-                scored_gt = per_frame_gt(gt, model_dir, trial.instance_map)
+                scored_gt, instance_reports = per_frame_gt(gt, model_dir, trial.instance_map)
+                for trial_name, instance_summary in instance_reports.items():
+                    print(instance_summary.row(trial_name))
             arch = model.embedding.encoder.__class__.__name__
             label = arch if len(args.model) == 1 else f"{arch}[{model_dir.name}]"
             wanted = ([args.method] if n == 0 else []) + (args.methods if gt else [])

@@ -58,6 +58,7 @@ from byenc_ros.visibility import PlaceEvidence
 from byenc_ros.wire import (
     ASSOCIATIONS_TOPIC,
     FINALIZE_SERVICE,
+    INSTANCE_MERGES_TOPIC,
     INSTANCES_TOPIC,
     MARKERS_TOPIC,
     PLACE_CHECKS_TOPIC,
@@ -65,6 +66,7 @@ from byenc_ros.wire import (
     PayloadError,
     associations_payload,
     clouds_from_instances,
+    parse_instance_merges,
     parse_place_checks,
     parse_votes,
     unpack_cloud,
@@ -99,6 +101,8 @@ PARAMETERS: ParameterTable = {
                                        (0.0, 100.0)),
     "place_checks_topic": ParameterSpec(PLACE_CHECKS_TOPIC, "input: the mapper's checks of the reference objects' "
                                                             "old places (removed vs unseen)"),
+    "instance_merges_topic": ParameterSpec(INSTANCE_MERGES_TOPIC, "input: a per_frame mapper's merged and kept "
+                                                                  "instances"),
     "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the markers"),
     "qos_depth": ParameterSpec(50, "history depth of the reliable votes subscription", QOS_DEPTH_RANGE),
     **WARNING_PERIOD_PARAMETER,
@@ -149,6 +153,8 @@ class AssociationNode(Node):
         self.create_subscription(PointCloud2, p.instance_map_topic, self._on_instances, latched_qos(),
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(String, p.place_checks_topic, self._on_place_checks, latched_qos())
+        self.instance_merges: tuple[dict[int, int], set[int]] | None = None  # from a per_frame mapper
+        self.create_subscription(String, p.instance_merges_topic, self._on_instance_merges, latched_qos())
         self.create_service(Trigger, p.finalize_service, self._on_finalize)
         self.create_timer(1.0 / p.publish_rate_hz, self._on_timer)
         self.get_logger().info(f"{self.resolve_topic_name(p.votes_topic)} -> "
@@ -200,6 +206,15 @@ class AssociationNode(Node):
         with self._lock:
             self.evidence = evidence
 
+    def _on_instance_merges(self, message: String) -> None:
+        try:
+            merges = parse_instance_merges(message.data)
+        except PayloadError as error:
+            self.problems.warn(f"instance merges rejected: {error}")
+            return
+        with self._lock:
+            self.instance_merges, self._changed = merges, True
+
     def _on_timer(self) -> None:
         idle = self._last_votes_s is not None and time.monotonic() - self._last_votes_s >= self.params.idle_timeout_s
         if idle and not self._final:
@@ -220,14 +235,15 @@ class AssociationNode(Node):
         """Publish the current assignment (and markers); returns the payload. The final one also says what
         moved (registering each matched pair) and which unmatched reference objects were removed."""
         with self._lock:
-            novel = novel_ids(self.state, self.novelty)
+            state = self.state if self.instance_merges is None else self.state.tracked(*self.instance_merges)
+            novel = novel_ids(state, self.novelty)
             registrations = PairRegistrations(self.new_clouds, self.reference_clouds)
-            assignment = (verified_assignment(self.method, self.state, self.other, self.params.weight, novel,
+            assignment = (verified_assignment(self.method, state, self.other, self.params.weight, novel,
                                               registrations) if final and self.params.novelty
-                          else method_assignment(self.method, self.state, self.other, self.params.weight, novel))
-            changes = (describe_changes(self.state, assignment, registrations, self.evidence,
+                          else method_assignment(self.method, state, self.other, self.params.weight, novel))
+            changes = (describe_changes(state, assignment, registrations, self.evidence,
                                         self.params.moved_threshold_m) if final else None)
-            payload = associations_payload(self.state, *self._stamp, final=final, method=self.method.name,
+            payload = associations_payload(state, *self._stamp, final=final, method=self.method.name,
                                            assignment=assignment, frames=self.frames, changes=changes)
             markers = association_markers(payload, self.new_centroids, self.reference_centroids,
                                           self.reference_clouds, self.params.world_frame)

@@ -38,9 +38,11 @@ from byenc_ros.nodes.common import (
 from byenc_ros.ros_messages import cloud_message, message_class
 from byenc_ros.visibility import PlaceChecker, place_config
 from byenc_ros.wire import (
+    INSTANCE_MERGES_TOPIC,
     INSTANCES_TOPIC,
     OBSERVATIONS_TOPIC,
     PLACE_CHECKS_TOPIC,
+    instance_merges_payload,
     instances_cloud,
     observation_cloud,
     place_checks_payload,
@@ -92,6 +94,8 @@ PARAMETERS: ParameterTable = {
     "place_checks_topic": ParameterSpec(PLACE_CHECKS_TOPIC, "output: place checks so far (JSON), latched, with "
                                                             "the instance map"),
     "camera_frame": ParameterSpec(CAMERA_FRAME, "frame id of the observations when the colour image has none"),
+    "instance_merges_topic": ParameterSpec(INSTANCE_MERGES_TOPIC, "output (instance_ids per_frame): merged and kept "
+                                                                  "instances (JSON), latched, with the instance map"),
     **WARNING_PERIOD_PARAMETER,
 }
 
@@ -135,6 +139,8 @@ class MapperNode(Node):
         self.observations_publisher = self.create_publisher(PointCloud2, p.observations_topic,
                                                             reliable_qos(p.output_qos_depth))
         self.instances_publisher = self.create_publisher(PointCloud2, p.instance_map_topic, latched_qos())
+        self.merges_publisher = (self.create_publisher(String, p.instance_merges_topic, latched_qos())
+                                 if self.instance_map.tracker is not None else None)
         self.create_timer(p.instance_map_period_s, self._publish_instance_map)
         self.get_logger().info(f"mapping {', '.join(self.topics.values())} -> {p.observations_topic}, "
                                f"{p.instance_map_topic}")
@@ -182,6 +188,10 @@ class MapperNode(Node):
         if not self._map_changed:
             return
         self._map_changed = False
+        if self.merges_publisher is not None:  # before the map, so the association never lacks a map's merges
+            payload = instance_merges_payload(self.instance_map.merged_ids, self.instance_map.instance_ids,
+                                              self._last_stamp_ns or 0)
+            self.merges_publisher.publish(String(data=json.dumps(payload)))
         self.instances_publisher.publish(cloud_message(*instances_cloud(self.instance_map.instance_clouds()),
                                                        self._last_stamp_ns, self.params.world_frame))
 
