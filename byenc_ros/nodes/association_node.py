@@ -8,6 +8,7 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -161,11 +162,17 @@ class AssociationNode(Node):
                                f"{self.resolve_topic_name(p.associations_topic)} ({p.method}); "
                                f"{len(self._known_references)} reference objects")
 
-    def _on_votes(self, message: String) -> None:
+    def _parsed(self, parse: Callable[[str], Any], message: String, what: str) -> Any | None:
+        """parse(message.data), or None after a throttled warning "<what> rejected: <why>"."""
         try:
-            votes = parse_votes(message.data)
+            return parse(message.data)
         except PayloadError as error:
-            self.problems.warn(f"votes message rejected: {error}")
+            self.problems.warn(f"{what} rejected: {error}")
+            return None
+
+    def _on_votes(self, message: String) -> None:
+        votes = self._parsed(parse_votes, message, "votes message")
+        if votes is None:
             return
         unknown = sorted({i for o in votes.observations for i in o.reference_ids} - self._known_references)
         if unknown:
@@ -198,22 +205,16 @@ class AssociationNode(Node):
             self.new_clouds, self.new_centroids, self.other, self._changed = clouds, centroids, other, True
 
     def _on_place_checks(self, message: String) -> None:
-        try:
-            evidence = parse_place_checks(message.data)
-        except PayloadError as error:
-            self.problems.warn(f"place checks rejected: {error}")
-            return
-        with self._lock:
-            self.evidence = evidence
+        evidence = self._parsed(parse_place_checks, message, "place checks")
+        if evidence is not None:
+            with self._lock:
+                self.evidence = evidence
 
     def _on_instance_merges(self, message: String) -> None:
-        try:
-            merges = parse_instance_merges(message.data)
-        except PayloadError as error:
-            self.problems.warn(f"instance merges rejected: {error}")
-            return
-        with self._lock:
-            self.instance_merges, self._changed = merges, True
+        merges = self._parsed(parse_instance_merges, message, "instance merges")
+        if merges is not None:
+            with self._lock:
+                self.instance_merges, self._changed = merges, True
 
     def _on_timer(self) -> None:
         idle = self._last_votes_s is not None and time.monotonic() - self._last_votes_s >= self.params.idle_timeout_s
