@@ -27,10 +27,11 @@
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
+  <!-- compressed images (byenc_ros/compressed.py: jpeg / png) -->
+  <exec_depend>python3-pil</exec_depend>
 
   <!-- the simulator (byenc_ros/sim, `simulate`; setup.py extra "sim") is optional: only the tests need it -->
   <test_depend>python3-pybullet-pip</test_depend>
-  <test_depend>python3-pil</test_depend>
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-mcap-ros2-support-pip</test_depend>
 

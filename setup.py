@@ -39,7 +39,7 @@ setup(
     # colcon test picks pytest when the "test" extra names it (colcon-core reads extras_require; setuptools
     # ignores tests_require, and colcon then falls back to unittest, which finds nothing)
     # "sim": the optional pybullet simulator (byenc_ros/sim, `simulate`); the tests simulate scenes too
-    extras_require={"sim": ["pybullet", "pillow"], "test": ["pytest", "pybullet", "pillow", "mcap-ros2-support"]},
+    extras_require={"sim": ["pybullet"], "test": ["pytest", "pybullet", "mcap-ros2-support"]},
     entry_points={
         "console_scripts": [f"{name} = {target}" for name, target in CONSOLE_SCRIPTS.items()],
     },

@@ -35,7 +35,7 @@ from byenc_ros.conversions import (
     DEPTH_ENCODINGS,
     ConversionError,
     MessageFields,
-    _as_uint8,
+    as_uint8,
     depth_to_millimetres,
     header_fields,
 )
@@ -64,7 +64,7 @@ def _codec(image_format: str, what: str) -> str:
 def _open(data: Any, codec: str, what: str) -> Image.Image:
     """Decode a payload with pillow as exactly the given codec."""
     try:
-        image = Image.open(io.BytesIO(_as_uint8(data).tobytes()), formats=[codec.upper()])
+        image = Image.open(io.BytesIO(as_uint8(data).tobytes()), formats=[codec.upper()])
         image.load()
     except UnidentifiedImageError as error:
         raise ConversionError(f"{what}: corrupt {codec} data (not a {codec} file)") from error
@@ -106,7 +106,7 @@ def _depth_encoding(image_format: str) -> str:
 def depth_from_compressed(msg: Any) -> np.ndarray:
     """compressedDepth CompressedImage (16UC1 or 32FC1, png) -> (H, W) float32 metres with 0 where invalid."""
     encoding = _depth_encoding(msg.format)
-    raw = _as_uint8(msg.data)
+    raw = as_uint8(msg.data)
     if raw.size <= CONFIG_HEADER.size:
         raise ConversionError(f"depth image: compressedDepth data has {raw.size} bytes, expected a "
                               f"{CONFIG_HEADER.size}-byte header and a png")

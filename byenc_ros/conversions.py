@@ -57,7 +57,7 @@ def ns_to_stamp(stamp_ns: int) -> tuple[int, int]:
     return sec, nanosec
 
 
-def _as_uint8(data: Any) -> np.ndarray:
+def as_uint8(data: Any) -> np.ndarray:
     """A flat uint8 view of a message's data field (numpy array, array.array, bytes or list)."""
     if isinstance(data, np.ndarray):
         return data.reshape(-1).view(np.uint8)
@@ -77,7 +77,7 @@ def image_to_array(msg: Any) -> np.ndarray:
         raise ConversionError("empty image (0 height or width)")
     if step < row_bytes:
         raise ConversionError(f"image step {step} is smaller than a row ({row_bytes} bytes)")
-    raw = _as_uint8(msg.data)
+    raw = as_uint8(msg.data)
     if raw.size < step * (height - 1) + row_bytes:
         raise ConversionError(f"image data has {raw.size} bytes, expected {step * height}")
     dtype = encoding.dtype.newbyteorder(">" if msg.is_bigendian else "<")
@@ -351,7 +351,7 @@ def read_point_fields(msg: Any, dtypes: dict[str, np.dtype | None]) -> dict[str,
         raise ConversionError(f"point cloud lacks fields {missing}")
     height, width = int(msg.height), int(msg.width)
     point_step, row_step = int(msg.point_step), int(msg.row_step)
-    raw = _as_uint8(msg.data)
+    raw = as_uint8(msg.data)
     if raw.size < row_step * height or row_step < point_step * width:
         raise ConversionError(f"point cloud data has {raw.size} bytes, expected {row_step * height}")
     rows = raw[: row_step * height].reshape(height, row_step)[:, : point_step * width]

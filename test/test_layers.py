@@ -114,5 +114,5 @@ def test_simulate_without_the_optional_simulator_packages_says_what_to_install(t
             f"sys.exit(simulate.main(['--out', {str(tmp_path / 'scene')!r}, '--seed', '1']))")
     result = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2, result.stderr
-    assert "simulate: the simulator needs pybullet and pillow" in result.stderr and "Traceback" not in result.stderr
+    assert "simulate: the simulator needs pybullet" in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "scene").exists()

@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
             Segmenter,
             simulate,
         )
-    except ModuleNotFoundError as error:  # pybullet and pillow are the optional "sim" extra
-        print(f"simulate: the simulator needs pybullet and pillow (pip install pybullet pillow): {error}",
+    except ModuleNotFoundError as error:  # pybullet is the optional "sim" extra
+        print(f"simulate: the simulator needs pybullet (pip install pybullet): {error}",
               file=sys.stderr)
         return 2
     parser = argparse.ArgumentParser(prog="simulate", description=__doc__)
