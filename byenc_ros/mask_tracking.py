@@ -9,7 +9,8 @@ voxel, so depth noise does not break the overlap) and compared with the voxels o
   mask): it is skipped, so that it does not fuse the two;
 - any other mask starts a new instance;
 - two instances that come to share at least `merge_overlap` of the smaller one's voxels are one object seen first
-  from two sides: the younger is merged into the older (`merges()` says which);
+  from two sides: the younger is merged into the older (`merges()` says which), unless a frame ever showed them
+  as two masks (then they are two objects side by side, sharing the voxels along where they touch);
 - an instance seen in fewer than `min_observations` frames is a ghost (a spurious or broken mask): the map leaves
   it out (`InstanceMap.instance_ids`).
 """
@@ -50,6 +51,7 @@ class MaskTracker:
         self._owners: dict[int, set[int]] = {}  # voxel key -> instances holding it
         self._next_id = 1
         self._merged: dict[int, int] = {}
+        self._apart: set[tuple[int, int]] = set()  # instance pairs one frame showed as two masks
         self.skipped_merged_masks = 0
 
     def assign(self, masks: dict[int, np.ndarray]) -> dict[int, int]:
@@ -71,6 +73,7 @@ class MaskTracker:
         for label, instance in assigned.items():
             self._add(instance, keys[label])
             touched.add(instance)
+        self._apart |= {(a, b) for a in touched for b in touched if a < b}
         self._merge_overlapping(touched)
         return {label: self.resolve(instance) for label, instance in assigned.items()}
 
@@ -99,6 +102,8 @@ class MaskTracker:
                 continue
             shared = Counter(other for key in voxels for other in self._owners[key] if other != instance)
             for other, count in shared.most_common():
+                if (min(instance, other), max(instance, other)) in self._apart:
+                    continue
                 if count >= self.config.merge_overlap * min(len(voxels), len(self._voxels[other])):
                     older, younger = min(instance, other), max(instance, other)
                     self._absorb(older, younger)
@@ -106,6 +111,8 @@ class MaskTracker:
                     voxels = self._voxels[older]
 
     def _absorb(self, older: int, younger: int) -> None:
+        self._apart |= {(min(older, b if a == younger else a), max(older, b if a == younger else a))
+                        for a, b in self._apart if younger in (a, b)}
         for key in self._voxels.pop(younger):
             owners = self._owners[key]
             owners.discard(younger)

@@ -53,6 +53,14 @@ def test_an_object_first_seen_from_two_sides_becomes_one_instance_once_the_views
     assert len(tracker.merges()) == 2
 
 
+def test_instances_a_frame_showed_apart_are_never_merged():
+    tracker = MaskTracker()
+    apart = tracker.assign({1: box_points((0.0, 0.0, 0.0)), 2: box_points((0.5, 0.0, 0.0))})
+    spanning = np.vstack([box_points((x, 0.0, 0.0), count=400) for x in np.arange(0.0, 0.55, 0.05)])
+    tracker.assign({7: spanning})  # one view over both (a bad mask) overlaps each of them heavily
+    assert tracker.resolve(apart[1]) != tracker.resolve(apart[2])
+
+
 def wall_frames(index: int, labels: dict[int, int]) -> Frame:
     """plane_frame's two rectangles (ids 7 and 300) under other labels; a label 0 drops that mask."""
     frame = plane_frame(index)
