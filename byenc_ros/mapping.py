@@ -114,7 +114,6 @@ class InstanceMap:
         self._colour_sum = np.zeros(3)
         self.tracker = MaskTracker(config.tracking) if config.instance_ids == "per_frame" else None
         self.mask_labels: list[tuple[int, int, int]] = []  # per_frame: (stamp, frame label, instance id as given)
-        self.last_merges: dict[int, int] = {}  # instances merged by the last integrate: {old id: surviving id}
 
     @property
     def observations(self) -> list[Observation]:
@@ -163,9 +162,9 @@ class InstanceMap:
         labels = self.tracker.assign({label: points[:, :3].astype(np.float64) @ R.T + t
                                       for label, points in masks.items()})
         self.mask_labels.extend((stamp_ns, label, instance) for label, instance in labels.items())
-        self.last_merges = {old: new for old, new in self.tracker.merges().items() if old not in before}
-        for old, new in self.last_merges.items():
-            self._merge(old, new)
+        for old, new in self.tracker.merges().items():
+            if old not in before:
+                self._merge(old, new)
         parts: dict[int, list[np.ndarray]] = {}
         for label, instance in labels.items():
             parts.setdefault(instance, []).append(masks[label])

@@ -53,15 +53,13 @@ def associate_trial(
     for frame in frames:
         result.places.update(frame)
         observations = result.instance_map.integrate(frame)
-        for old, new in result.instance_map.last_merges.items():  # per-frame ids: one object seen as two
-            result.state.merge(old, new)
         neighbour_ids, distances = model.neighbours([o.points for o in observations], k)
         for observation, ids, dists in zip(observations, neighbour_ids, distances, strict=True):
             result.state.add_votes(observation.instance_id, ids, dists)
         result.frames += 1
         result.last_stamp_ns = frame.stamp_ns
-    if result.instance_map.tracker is not None:  # ghosts of the per-frame segmenter are no objects
-        result.state = result.state.restricted(result.instance_map.instance_ids)
+    if result.instance_map.tracker is not None:  # per-frame ids: merged instances, and ghosts that are no objects
+        result.state = result.state.tracked(result.instance_map.merged_ids, result.instance_map.instance_ids)
     return result
 
 
