@@ -4,11 +4,17 @@ nothing from one frame to the next and which misses, splits and merges objects n
 Each mask's back-projected world points are reduced to voxels of `voxel_size_m` (coarser than the map's fusion
 voxel, so depth noise does not break the overlap) and compared with the voxels of the instances seen so far:
 - the mask joins the instance holding the largest share of its voxels when that share is at least `min_overlap`
-  (several masks of one frame may join one instance: the halves of a split mask);
-- a mask with a second instance holding at least `merged_share` of its voxels shows two objects at once (a merged
-  mask): it is skipped, so that it does not fuse the two;
+  (several masks of one frame may join one instance: the halves of a split mask). Only an instance's
+  established voxels count: those its masks covered in at least `established_frames` frames (all of them while
+  the instance is younger than that). A merged mask that joins an instance while its second object is still
+  unknown adds that object's voxels once; they never become established, so when the second object's own mask
+  comes it starts an instance of its own instead of following the first;
+- a mask of which a second instance holds at least `merged_share` of the voxels, counting those the first does
+  not hold, shows two objects at once (a merged mask): it is skipped, so that it does not fuse the two (voxels
+  both hold are where two objects touch or one stands in the other, as a can in a bowl);
 - any other mask starts a new instance;
-- two instances that come to share at least `merge_overlap` of the smaller one's voxels are one object seen first
+- two instances that come to share at least `merge_overlap` of the smaller one's established voxels (voxels
+  established in both) are one object seen first
   from two sides: the younger is merged into the older (`merges()` says which), unless a frame ever showed them
   as two masks (then they are two objects side by side, sharing the voxels along where they touch);
 - an instance seen in fewer than `min_observations` frames is a ghost (a spurious or broken mask): the map leaves
@@ -34,6 +40,7 @@ class TrackingConfig:
     merged_share: float = 0.2
     merge_overlap: float = 0.5
     min_observations: int = 3
+    established_frames: int = 2
 
 
 def voxel_keys(points: np.ndarray, voxel_size_m: float) -> np.ndarray:
@@ -47,7 +54,8 @@ class MaskTracker:
 
     def __init__(self, config: TrackingConfig = TrackingConfig()):
         self.config = config
-        self._voxels: dict[int, set[int]] = {}
+        self._support: dict[int, Counter[int]] = {}  # instance -> {voxel key: frames its masks covered it in}
+        self._frames: Counter[int] = Counter()  # instance -> frames it was seen in
         self._owners: dict[int, set[int]] = {}  # voxel key -> instances holding it
         self._next_id = 1
         self._merged: dict[int, int] = {}
@@ -60,18 +68,22 @@ class MaskTracker:
         assigned: dict[int, int] = {}
         touched: set[int] = set()
         for label, mask_keys in keys.items():
-            shares = Counter(owner for key in mask_keys.tolist() for owner in self._owners.get(key, ()))
-            ranked = [(count / len(mask_keys), instance) for instance, count in shares.most_common(2)]
-            if len(ranked) == 2 and ranked[1][0] >= self.config.merged_share:
-                self.skipped_merged_masks += 1
-                continue
-            if ranked and ranked[0][0] >= self.config.min_overlap:
-                assigned[label] = ranked[0][1]
+            holders = [{owner for owner in self._owners.get(key, ()) if self._established(owner, key)}
+                       for key in mask_keys.tolist()]
+            best = Counter(owner for owners in holders for owner in owners).most_common(1)
+            if best and best[0][1] >= self.config.min_overlap * len(mask_keys):
+                instance = best[0][0]
+                second = Counter(owner for owners in holders if instance not in owners for owner in owners)
+                if second and second.most_common(1)[0][1] >= self.config.merged_share * len(mask_keys):
+                    self.skipped_merged_masks += 1
+                    continue
+                assigned[label] = instance
             else:
                 assigned[label] = self._next_id
                 self._next_id += 1
-        for label, instance in assigned.items():
-            self._add(instance, keys[label])
+        for instance in set(assigned.values()):
+            frame_keys = np.unique(np.concatenate([keys[label] for label, i in assigned.items() if i == instance]))
+            self._add(instance, frame_keys)
             touched.add(instance)
         self._apart |= {(a, b) for a in touched for b in touched if a < b}
         self._merge_overlapping(touched)
@@ -87,35 +99,44 @@ class MaskTracker:
         """{merged-away id: surviving id} of every merge so far."""
         return {old: self.resolve(old) for old in self._merged}
 
+    def _established(self, instance_id: int, key: int) -> bool:
+        needed = min(self.config.established_frames, self._frames[instance_id])
+        return self._support[instance_id][key] >= needed
+
+    def _established_voxels(self, instance_id: int) -> list[int]:
+        return [key for key in self._support[instance_id] if self._established(instance_id, key)]
+
     def _add(self, instance_id: int, keys: np.ndarray) -> None:
-        voxels = self._voxels.setdefault(instance_id, set())
+        """One frame's voxels of an instance (the union of its masks in that frame)."""
+        support = self._support.setdefault(instance_id, Counter())
         for key in keys.tolist():
-            if key not in voxels:
-                voxels.add(key)
+            if key not in support:
                 self._owners.setdefault(key, set()).add(instance_id)
+            support[key] += 1
+        self._frames[instance_id] += 1
 
     def _merge_overlapping(self, touched: set[int]) -> None:
         for instance in sorted(touched):
             instance = self.resolve(instance)
-            voxels = self._voxels.get(instance)
-            if not voxels:
-                continue
-            shared = Counter(other for key in voxels for other in self._owners[key] if other != instance)
+            voxels = self._established_voxels(instance)
+            shared = Counter(other for key in voxels for other in self._owners[key]
+                             if other != instance and self._established(other, key))
             for other, count in shared.most_common():
                 if (min(instance, other), max(instance, other)) in self._apart:
                     continue
-                if count >= self.config.merge_overlap * min(len(voxels), len(self._voxels[other])):
+                if count >= self.config.merge_overlap * min(len(voxels), len(self._established_voxels(other))):
                     older, younger = min(instance, other), max(instance, other)
                     self._absorb(older, younger)
                     instance = older
-                    voxels = self._voxels[older]
+                    voxels = self._established_voxels(older)
 
     def _absorb(self, older: int, younger: int) -> None:
         self._apart |= {(min(older, b if a == younger else a), max(older, b if a == younger else a))
                         for a, b in self._apart if younger in (a, b)}
-        for key in self._voxels.pop(younger):
+        for key, count in self._support.pop(younger).items():
             owners = self._owners[key]
             owners.discard(younger)
             owners.add(older)
-            self._voxels[older].add(key)
+            self._support[older][key] += count
+        self._frames[older] += self._frames.pop(younger)
         self._merged[younger] = older

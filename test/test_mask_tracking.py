@@ -61,6 +61,30 @@ def test_instances_a_frame_showed_apart_are_never_merged():
     assert tracker.resolve(apart[1]) != tracker.resolve(apart[2])
 
 
+def test_a_merged_mask_met_before_its_second_object_does_not_fuse_the_two():
+    tracker = MaskTracker()
+    a, b = (0.0, 0.0, 0.0), (0.12, 0.0, 0.0)
+    first = tracker.assign({1: box_points(a)})[1]
+    # A and the still unknown B in one mask: A holds enough of it to take it, B's voxels come in once
+    assert tracker.assign({4: np.vstack([box_points(a), box_points(b)])}) == {4: first}
+    apart = tracker.assign({8: box_points(a), 9: box_points(b)})
+    assert apart[8] == first and apart[9] != first  # B's own mask starts its own instance
+    for _ in range(5):
+        again = tracker.assign({2: box_points(b), 3: box_points(a)})
+        assert again == {2: apart[9], 3: first}
+    assert tracker.merges() == {}
+
+
+def test_an_object_whose_voxels_touch_another_is_not_taken_for_a_merged_mask():
+    tracker = MaskTracker()
+    bowl, can = (0.0, 0.0, 0.0), (0.07, 0.0, 0.0)  # 3 cm of the can share the bowl's voxels
+    ids = tracker.assign({1: box_points(bowl), 2: box_points(can)})
+    for _ in range(3):
+        assert tracker.assign({5: box_points(can)}) == {5: ids[2]}
+        assert tracker.assign({6: box_points(bowl)}) == {6: ids[1]}
+    assert tracker.skipped_merged_masks == 0
+
+
 def wall_frames(index: int, labels: dict[int, int]) -> Frame:
     """plane_frame's two rectangles (ids 7 and 300) under other labels; a label 0 drops that mask."""
     frame = plane_frame(index)
