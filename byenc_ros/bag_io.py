@@ -1,7 +1,8 @@
 """Trial bags: read a trial's topics into Frames, write Frames as a trial bag.
 
 A trial is a rosbag2 directory (metadata.yaml + .mcap files) or a bare .mcap file. Messages are
-read with the official mcap reader and deserialised with the rosbags Jazzy typestore; bags are
+read with the official mcap reader and deserialised with the rosbags Jazzy typestore; a file whose recording was
+cut off (no summary or footer: the battery died) is read linearly up to its last complete record. Bags are
 written with rosbags (MCAP storage, bag format 9). Images may be raw or compressed (each topic's type in
 the bag decides), camera poses PoseStamped, /tf or odometry (byenc_ros.frame_assembly).
 """
@@ -9,6 +10,7 @@ the bag decides), camera poses PoseStamped, /tf or odometry (byenc_ros.frame_ass
 from __future__ import annotations
 
 import logging
+import struct
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, replace
@@ -17,7 +19,11 @@ from typing import Any
 
 import numpy as np
 import yaml
-from mcap.reader import make_reader
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.records import Channel, Schema
+from mcap.stream_reader import MAGIC_SIZE, StreamReader
+from mcap.summary import Summary
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
 from rosbags.typesys import Stores, get_typestore
@@ -116,29 +122,75 @@ def mcap_files(path: Path) -> list[Path]:
     return files
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+READ_ERRORS = (McapError, OSError, struct.error, ValueError)  # what a damaged file raises in the mcap reader
+
+
+def _summary(file: Path, stream: Any) -> Summary | None:
+    """The file's summary section; None when the file was cut off (no readable footer). BagError when the
+    file is empty or not MCAP at all."""
+    magic = stream.read(MAGIC_SIZE)
+    if not magic:
+        raise BagError(f"{file}: empty file")
+    if magic != MCAP_MAGIC:
+        raise BagError(f"{file}: not an MCAP file")
+    stream.seek(0)
+    try:
+        return make_reader(stream).get_summary()
+    except READ_ERRORS:
+        return None
+    finally:
+        stream.seek(0)
+
+
 def bag_topics(path: Path) -> dict[str, str]:
-    """Topic -> message type of every channel in the bag."""
+    """Topic -> message type of every channel in the bag (of a cut-off file: of the channels it still has)."""
     topics: dict[str, str] = {}
     for file in mcap_files(path):
         with file.open("rb") as stream:
-            summary = make_reader(stream).get_summary()
-        if summary is None:
-            continue
-        for channel in summary.channels.values():
-            topics[channel.topic] = summary.schemas[channel.schema_id].name
+            summary = _summary(file, stream)
+            if summary is not None:
+                for channel in summary.channels.values():
+                    topics[channel.topic] = summary.schemas[channel.schema_id].name
+                continue
+            schemas: dict[int, str] = {}
+            try:
+                for record in StreamReader(stream).records:
+                    if isinstance(record, Schema):
+                        schemas[record.id] = record.name
+                    elif isinstance(record, Channel) and record.schema_id in schemas:
+                        topics[record.topic] = schemas[record.schema_id]
+            except READ_ERRORS:
+                pass
     return topics
 
 
-def iter_bag_messages(path: Path, topics: Iterable[str] | None = None) -> Iterator[BagMessage]:
-    """Serialised messages in log-time order, optionally only of some topics."""
+def iter_bag_messages(path: Path, topics: Iterable[str] | None = None,
+                      cut_offs: list[str] | None = None) -> Iterator[BagMessage]:
+    """Serialised messages in log-time order, optionally only of some topics. A cut-off file gives its messages
+    in recorded order up to its last complete record, and a note on `cut_offs`."""
     wanted = None if topics is None else list(topics)
     for file in mcap_files(path):
         with file.open("rb") as stream:
-            reader = make_reader(stream)
-            for schema, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
-                if schema is None:
-                    continue
-                yield BagMessage(channel.topic, schema.name, message.log_time, message.data)
+            if _summary(file, stream) is not None:
+                messages = make_reader(stream).iter_messages(topics=wanted, log_time_order=True)
+                try:
+                    for schema, channel, message in messages:
+                        if schema is not None:
+                            yield BagMessage(channel.topic, schema.name, message.log_time, message.data)
+                except READ_ERRORS as error:
+                    raise BagError(f"{file}: damaged ({type(error).__name__}: {error})") from None
+                continue
+            try:
+                for schema, channel, message in NonSeekingReader(stream).iter_messages(topics=wanted,
+                                                                                       log_time_order=False):
+                    if schema is not None:
+                        yield BagMessage(channel.topic, schema.name, message.log_time, message.data)
+            except READ_ERRORS:
+                pass
+            if cut_offs is not None:
+                cut_offs.append(f"{file.name} ({file.stat().st_size} bytes) is cut off (no summary or footer): "
+                                "read up to its last complete record")
 
 
 @dataclass
@@ -147,6 +199,7 @@ class ReadStats:
 
     frames: int = 0
     skipped: Counter = field(default_factory=Counter)
+    cut_offs: list[str] = field(default_factory=list)  # the bag's files that were cut off
 
     @property
     def skipped_total(self) -> int:
@@ -190,13 +243,18 @@ class TrialReader:
         return key_of_topic
 
     def __iter__(self) -> Iterator[Frame]:
+        self.stats = ReadStats()
         key_of_topic = self._key_of_topic()
         assembler = FrameAssembler(self.poses, self.slop_ns, queue_size=1000)
-        for bag_message in iter_bag_messages(self.path, key_of_topic):
+        for bag_message in iter_bag_messages(self.path, key_of_topic, self.stats.cut_offs):
             yield from self._frames(assembler.push(key_of_topic[bag_message.topic], bag_message.decode()))
         yield from self._frames(assembler.finish())
         leftover = max(assembler.synchronizer.pending().values(), default=0)
-        if leftover:
+        if self.stats.cut_offs:  # one warning: what was cut and what was used
+            self.stats.skipped["incomplete"] += leftover
+            LOGGER.warning("%s: %s; %d frames used%s", self.path.name, "; ".join(self.stats.cut_offs),
+                           self.stats.frames, f", {leftover} incomplete at the end left out" if leftover else "")
+        elif leftover:
             self._skip("incomplete", f"{leftover} frame(s) at the end of the bag lack some topics")
 
     def _frames(self, result: AssemblyResult) -> Iterator[Frame]:

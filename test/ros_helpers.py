@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -91,9 +92,19 @@ class NodeProcess:
         try:
             return self.wait(timeout_s)
         except subprocess.TimeoutExpired:
+            threads = self.backtraces()
             self.process.kill()
             self.wait(timeout_s)
-            raise AssertionError(f"{self.command[-1]} did not stop on SIGINT:\n{self.log()}") from None
+            raise AssertionError(f"{self.command[-1]} did not stop on SIGINT:\n{self.log()}\n{threads}") from None
+
+    def backtraces(self) -> str:
+        """Every thread's native stack (gdb, where installed): where a process that does not stop hangs."""
+        gdb = shutil.which("gdb")
+        if gdb is None:
+            return "(no gdb for the threads' stacks)"
+        result = subprocess.run([gdb, "-p", str(self.process.pid), "-batch", "-ex", "thread apply all bt 25"],
+                                capture_output=True, text=True, timeout=120)
+        return result.stdout[-20000:]
 
 
 def stop_all(processes: Sequence[NodeProcess]) -> None:

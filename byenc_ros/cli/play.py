@@ -63,7 +63,9 @@ def play(node: Node, bag: Path, topics: list[str] | None, rate: float, start_s: 
     first_ns: int | None = None
     started = time.monotonic()
     count = 0
-    for message in tqdm(iter_bag_messages(bag, wanted), desc=f"play {bag.name}", unit="msg", disable=not progress):
+    cut_offs: list[str] = []
+    messages = iter_bag_messages(bag, wanted, cut_offs)
+    for message in tqdm(messages, desc=f"play {bag.name}", unit="msg", disable=not progress):
         if first_ns is None:
             first_ns = message.log_time_ns
         offset_s = (message.log_time_ns - first_ns) / 1e9 - start_s
@@ -76,6 +78,8 @@ def play(node: Node, bag: Path, topics: list[str] | None, rate: float, start_s: 
             break
         publishers[message.topic].publish(message.data)
         count += 1
+    if cut_offs:
+        node.get_logger().warning(f"{bag.name}: {'; '.join(cut_offs)}; {count} messages played")
     return count
 
 
