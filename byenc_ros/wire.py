@@ -35,6 +35,8 @@ VOTES_TOPIC = "byenc/votes"
 ASSOCIATIONS_TOPIC = "byenc/associations"
 MARKERS_TOPIC = "byenc/association_markers"
 FINALIZE_SERVICE = "byenc/finalize"
+RESET_SERVICE = "byenc/reset"
+VOTES_HISTORY = 300  # votes messages the encoder keeps for a late or restarted association node (30 s at 10 Hz)
 PLACE_CHECKS_TOPIC = "byenc/place_checks"
 INSTANCE_MERGES_TOPIC = "byenc/instance_merges"
 

@@ -75,8 +75,10 @@
     observations_topic: "byenc/observations"
     # output: per-frame neighbour reference ids and distances (JSON)
     votes_topic: "byenc/votes"
-    # history depth of the reliable input and output (range [1, 1000])
+    # history depth of the reliable observations subscription (range [1, 1000])
     qos_depth: 50
+    # votes messages kept (reliable, transient local) for an association node that starts late or restarts mid-trial (range [1, 1000])
+    votes_history: 300
     # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
     warning_period_s: 5.0
 
@@ -114,7 +116,15 @@
     instance_merges_topic: "byenc/instance_merges"
     # frame id of the markers
     world_frame: "map"
-    # history depth of the reliable votes subscription (range [1, 1000])
-    qos_depth: 50
+    # history depth of the reliable, transient-local votes subscription (at least the encoder's votes_history: a restarted node gets that many at once) (range [1, 1000])
+    qos_depth: 300
+    # directory of the votes journal (<node name>.votes.jsonl); empty: $ROS_HOME/byenc_ros (~/.ros/byenc_ros)
+    state_dir: ""
+    # resume the tallies from an open journal of the same model and trial; false: start afresh (the old journal is kept as *.old)
+    resume: true
+    # a resumed journal continues only when the first votes received lie in its trial and at most this long after its last ones [s] (range [0.0, 86400.0])
+    resume_gap_s: 60.0
+    # std_srvs/Trigger service that drops the tallies and the journal (a new trial)
+    reset_service: "byenc/reset"
     # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
     warning_period_s: 5.0

@@ -8,6 +8,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -32,11 +33,13 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def ros_environment(offset: int, source_tree: bool = True) -> dict[str, str]:
-    """os.environ plus a domain id of its own (1..100, from pid and offset), localhost discovery, Fast DDS;
-    with source_tree, this checkout first on PYTHONPATH (without: for installed executables)."""
+    """os.environ plus a domain id of its own (1..100, from pid and offset), localhost discovery, Fast DDS, a
+    ROS_HOME of its own (the association node's journal lives there); with source_tree, this checkout first on
+    PYTHONPATH (without: for installed executables)."""
     domain = 1 + (os.getpid() * 3 + offset) % 100
+    ros_home = Path(tempfile.gettempdir()) / f"byenc_test_ros_home_{os.getpid()}_{offset}"
     env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
-           "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp", "PYTHONUNBUFFERED": "1"}
+           "RMW_IMPLEMENTATION": "rmw_fastrtps_cpp", "PYTHONUNBUFFERED": "1", "ROS_HOME": str(ros_home)}
     if source_tree:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH", "")) if p)
     else:

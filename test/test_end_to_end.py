@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -114,7 +114,10 @@ def wait_for_graph(probe: Probe, expected: dict[str, str], processes: list[NodeP
                      lambda: f"the nodes to subscribe to {expected}\n" + "\n".join(p.log() for p in processes))
 
 
-def run_live(install: Path, model: Path, scene: Path, work: Path, setup: Setup) -> LiveRun:
+def run_live(install: Path, model: Path, scene: Path, work: Path, setup: Setup,
+             during_play: Callable[[list[NodeProcess], Path], None] | None = None) -> LiveRun:
+    """One live run; during_play(nodes, updates file), called once play has started, may kill and restart nodes
+    (replacing them in the list)."""
     env = ros_environment(setup.offset, source_tree=False)
     parameters = [*setup.ros_args(), "--params-file",
                   str(install / "byenc_ros" / "share" / "byenc_ros" / "config" / "byenc.yaml"),
@@ -141,6 +144,9 @@ def run_live(install: Path, model: Path, scene: Path, work: Path, setup: Setup) 
         play = NodeProcess(installed(install, "play", "--bag", str(scene / "new"), "--wait-subscribers", "30",
                                      "--linger", "0.5", *setup.ros_args()), env, work / "play.log")
         processes.append(play)
+        if during_play is not None:
+            during_play(nodes, record)
+            processes[:len(nodes)] = nodes
         assert play.wait(120) == 0, play.log()
         play_ended_ns = time.time_ns()
         assert listener.wait(60 + IDLE_TIMEOUT_S) == 0, listener.log() + "\n".join(n.log() for n in nodes)
@@ -241,3 +247,39 @@ def test_the_open_world_report_agrees_with_the_scene(offline: dict, scene: Path,
     status = {o["new_id"]: (o["reference_id"], o["moved"]) for o in offline["objects"]}
     matched = [o for o in gt["objects"] if status[o["new_id"]][0] == o["reference_id"]]
     assert len(matched) >= 3 and all(status[o["new_id"]][1] == o["moved"] for o in matched)
+
+
+def kill_and_restart(name: str, after_frames: int, offset: int) -> Callable[[list[NodeProcess], Path], None]:
+    """A during_play hook: once the listener has seen `after_frames` frames counted, kill -9 the node `name` (no
+    clean-up of any kind) and start it again with the same command line."""
+    def crash(nodes: list[NodeProcess], record: Path) -> None:
+        def counted() -> int:
+            lines = record.read_text().splitlines() if record.exists() else []
+            return max((json.loads(line)["payload"]["frames"] for line in lines), default=0)
+        deadline = time.monotonic() + 60
+        while counted() < after_frames:
+            assert time.monotonic() < deadline, f"{after_frames} frames were never counted"
+            time.sleep(0.02)
+        index = next(i for i, n in enumerate(nodes) if f"/lib/byenc_ros/{name} " in n.command[-1])
+        killed = nodes[index]
+        killed.process.kill()
+        killed.wait(10)
+        nodes[index] = NodeProcess(killed.command, ros_environment(offset, source_tree=False),
+                                   killed.log_path.with_name(f"{name}-restarted.log"))
+    return crash
+
+
+def test_an_association_node_killed_mid_trial_resumes_and_ends_with_the_uninterrupted_result(
+        colcon_install: Path, model: Path, scene: Path, offline: dict, tmp_path: Path):
+    # the encoder keeps the last 30 votes: enough for the frames sent while the association node was down, too
+    # few for the trial (50): the first ones come back from the journal only
+    setup = Setup("restarted", ("mapper", "encoder", "association"), (*TUNED, "votes_history:=30"), offset=71)
+    live = run_live(colcon_install, model, scene, tmp_path, setup, kill_and_restart("association", 20, setup.offset))
+    resumed = [line for line in (tmp_path / "association-restarted.log").read_text().splitlines() if "resumed" in line]
+    assert resumed and 20 <= int(resumed[0].split("resumed ")[1].split()[0]) < 50, resumed  # it did crash mid-trial
+    final = live.records[-1]["payload"]
+    assert final["final"] and final["frames"] == offline["frames"] == 50, live.logs
+    assert final["stamp"] == offline["stamp"]
+    assert assignment(final) == assignment(offline)
+    assert [(o["new_id"], o["votes"], o["observations"]) for o in final["objects"]] == \
+        [(o["new_id"], o["votes"], o["observations"]) for o in offline["objects"]]

@@ -37,7 +37,7 @@ from byenc_ros.nodes.common import latched_qos, reliable_qos
 from byenc_ros.ros_messages import cloud_message, frame_messages, message_class, ros_message
 from byenc_ros.scene_model import BANK_NAME
 from byenc_ros.sync import FRAME_KEYS
-from byenc_ros.wire import instances_cloud, observation_cloud, votes_payload
+from byenc_ros.wire import VOTES_HISTORY, instances_cloud, observation_cloud, votes_payload
 
 CAMERA_TOPICS = {"color": "/camera/color/image_raw", "depth": "/camera/depth/image_raw",
                  "instances": "/camera/instances/image_raw", "camera_info": "/camera/color/camera_info",
@@ -45,6 +45,7 @@ CAMERA_TOPICS = {"color": "/camera/color/image_raw", "depth": "/camera/depth/ima
 REFERENCE_IDS = (3, 9, 27)
 TIMEOUT_S = 20.0
 QUIET_PARAMETERS = ("-p", "warning_period_s:=600.0")  # every kind warns once in this module
+TEST_VOTES_TOPIC = "/association_test/votes"  # not the encoder fixture's /byenc/votes (its history would come too)
 
 
 @pytest.fixture(scope="module")
@@ -288,10 +289,11 @@ def test_encoder_rejects_bad_clouds_and_keeps_encoding(encoder: Harness):
 def association(probe: Probe, ros_env: dict[str, str], model_dir: Path, tmp_path_factory: pytest.TempPathFactory
                 ) -> Iterator[Harness]:
     process = _node("byenc_ros.nodes.association_node", "association", ros_env, model_dir,
-                    tmp_path_factory.mktemp("association"), "-p", "idle_timeout_s:=600.0")
+                    tmp_path_factory.mktemp("association"), "-p", "idle_timeout_s:=600.0", "-p",
+                    f"votes_topic:={TEST_VOTES_TOPIC}")
     try:
         harness = Harness(probe, process, "association")
-        harness.publisher = probe.node.create_publisher(String, "/byenc/votes", reliable_qos(50))
+        harness.publisher = probe.node.create_publisher(String, TEST_VOTES_TOPIC, latched_qos(VOTES_HISTORY))
         harness.associations = probe.record(String, "/byenc/associations", latched_qos())
         harness.wait_for_subscribers([harness.publisher])
         yield harness

@@ -1,14 +1,18 @@
 """`association`: byenc/votes -> running vote tallies -> assignment of the chosen method -> byenc/associations
 (latched JSON, msg_schemas/associations.schema.json) and byenc/association_markers; final on byenc/finalize or
-when no votes came for idle_timeout_s."""
+when no votes came for idle_timeout_s. Every votes message is journaled (byenc_ros.journal) before it is counted:
+a node killed mid-trial resumes its tallies, and the encoder's transient-local votes history gives it the votes
+sent while it was down (duplicates, by stamp, are counted once); byenc/reset starts afresh."""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +28,7 @@ from byenc_ros.association import AssociationState, ScoreMatrix
 from byenc_ros.bag_io import WORLD_FRAME
 from byenc_ros.bank import BankError
 from byenc_ros.conversions import ConversionError
+from byenc_ros.journal import VotesJournal, model_key
 from byenc_ros.methods import (
     DEFAULT_METHOD,
     METHODS,
@@ -41,7 +46,6 @@ from byenc_ros.nodes.common import (
     StartupError,
     declare_parameters,
     latched_qos,
-    reliable_qos,
     spin_nodes,
 )
 from byenc_ros.novelty import NoveltyThreshold, calibrate_novelty
@@ -53,7 +57,7 @@ from byenc_ros.open_world import (
     verified_assignment,
 )
 from byenc_ros.ros_messages import association_markers
-from byenc_ros.scene_model import ReferenceScene
+from byenc_ros.scene_model import BANK_NAME, ReferenceScene
 from byenc_ros.scores import ScoreProviderError
 from byenc_ros.visibility import PlaceEvidence
 from byenc_ros.wire import (
@@ -63,8 +67,11 @@ from byenc_ros.wire import (
     INSTANCES_TOPIC,
     MARKERS_TOPIC,
     PLACE_CHECKS_TOPIC,
+    RESET_SERVICE,
+    VOTES_HISTORY,
     VOTES_TOPIC,
     PayloadError,
+    Votes,
     associations_payload,
     clouds_from_instances,
     parse_instance_merges,
@@ -105,7 +112,17 @@ PARAMETERS: ParameterTable = {
     "instance_merges_topic": ParameterSpec(INSTANCE_MERGES_TOPIC, "input: a per_frame mapper's merged and kept "
                                                                   "instances"),
     "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the markers"),
-    "qos_depth": ParameterSpec(50, "history depth of the reliable votes subscription", QOS_DEPTH_RANGE),
+    "qos_depth": ParameterSpec(VOTES_HISTORY, "history depth of the reliable, transient-local votes subscription "
+                                              "(at least the encoder's votes_history: a restarted node gets that "
+                                              "many at once)", QOS_DEPTH_RANGE),
+    "state_dir": ParameterSpec("", "directory of the votes journal (<node name>.votes.jsonl); empty: "
+                                   "$ROS_HOME/byenc_ros (~/.ros/byenc_ros)"),
+    "resume": ParameterSpec(True, "resume the tallies from an open journal of the same model and trial; false: "
+                                  "start afresh (the old journal is kept as *.old)"),
+    "resume_gap_s": ParameterSpec(60.0, "a resumed journal continues only when the first votes received lie in "
+                                        "its trial and at most this long after its last ones [s]", (0.0, 86400.0)),
+    "reset_service": ParameterSpec(RESET_SERVICE, "std_srvs/Trigger service that drops the tallies and the "
+                                                  "journal (a new trial)"),
     **WARNING_PERIOD_PARAMETER,
 }
 
@@ -137,6 +154,7 @@ class AssociationNode(Node):
         self._known_references = set(self.state.reference_ids)
         self.problems = ProblemLog(self, p.warning_period_s)
         self.frames = 0
+        self._voted_stamps: set[int] = set()  # ns of the votes counted: a message received twice counts once
         self.other: ScoreMatrix | None = None
         self.new_clouds: dict[int, np.ndarray] = {}
         self.new_centroids: dict[int, np.ndarray] = {}
@@ -147,7 +165,13 @@ class AssociationNode(Node):
         self._published_s = -float("inf")
         self.associations_publisher = self.create_publisher(String, p.associations_topic, latched_qos())
         self.markers_publisher = self.create_publisher(MarkerArray, p.markers_topic, latched_qos())
-        self.create_subscription(String, p.votes_topic, self._on_votes, reliable_qos(p.qos_depth))
+        self.journal = VotesJournal(self._journal_path(p.state_dir), model_key(Path(p.model_dir) / BANK_NAME))
+        self._resumed_trial: tuple[int, int] | None = None  # (first, last) stamp ns of a resumed journal
+        if p.resume:
+            self._resume()
+        else:
+            self.journal.set_aside()
+        self.create_subscription(String, p.votes_topic, self._on_votes, latched_qos(p.qos_depth))
         # Scoring a new instance map (A_other) takes 50-100 ms; in its own callback group (and executor thread)
         # it does not hold up the votes. _lock guards what it hands over.
         self._lock = threading.Lock()
@@ -157,6 +181,7 @@ class AssociationNode(Node):
         self.instance_merges: tuple[dict[int, int], set[int]] | None = None  # from a per_frame mapper
         self.create_subscription(String, p.instance_merges_topic, self._on_instance_merges, latched_qos())
         self.create_service(Trigger, p.finalize_service, self._on_finalize)
+        self.create_service(Trigger, p.reset_service, self._on_reset)
         self.create_timer(1.0 / p.publish_rate_hz, self._on_timer)
         self.get_logger().info(f"{self.resolve_topic_name(p.votes_topic)} -> "
                                f"{self.resolve_topic_name(p.associations_topic)} ({p.method}); "
@@ -170,6 +195,33 @@ class AssociationNode(Node):
             self.problems.warn(f"{what} rejected: {error}")
             return None
 
+    def _journal_path(self, state_dir: str) -> Path:
+        directory = (Path(state_dir) if state_dir else
+                     Path(os.environ.get("ROS_HOME", "~/.ros")).expanduser() / "byenc_ros")
+        return directory / f"{self.get_fully_qualified_name().strip('/').replace('/', '.')}.votes.jsonl"
+
+    def _resume(self) -> None:
+        """Count the votes of an open journal of this model again, as they came."""
+        contents = self.journal.resume()
+        if contents is None:
+            return
+        for text in contents.votes:
+            try:
+                self._count(parse_votes(text))
+            except (PayloadError, ValueError) as error:  # only what was accepted is journaled: another version?
+                self.get_logger().warning(f"{self.journal.path}: unreadable votes ({error}): starting afresh")
+                self._reset()
+                return
+        self._resumed_trial = (contents.trial_ns, max(self._voted_stamps, default=contents.trial_ns))
+        self.get_logger().info(f"resumed {self.frames} frames of votes from {self.journal.path}")
+
+    def _reset(self) -> None:
+        """Drop the tallies and the journal (kept as *.old)."""
+        self.journal.set_aside()
+        self.state = AssociationState(self.state.reference_ids)
+        self.frames, self._voted_stamps, self._resumed_trial = 0, set(), None
+        self._stamp, self._last_votes_s, self._final, self._changed = (0, 0), None, False, True
+
     def _on_votes(self, message: String) -> None:
         votes = self._parsed(parse_votes, message, "votes message")
         if votes is None:
@@ -179,6 +231,24 @@ class AssociationNode(Node):
             self.problems.warn(f"votes {votes.stamp_sec}.{votes.stamp_nanosec:09d} name reference ids {unknown} "
                                "that the model does not have (encoder and association use other models?), skipped")
             return
+        stamp_ns = votes.stamp_sec * 1_000_000_000 + votes.stamp_nanosec
+        if self._resumed_trial is not None:  # the first votes after a resume say whether the trial goes on
+            first_ns, last_ns = self._resumed_trial
+            self._resumed_trial = None
+            if not first_ns <= stamp_ns <= last_ns + self.params.resume_gap_s * 1e9:
+                self.get_logger().warning(f"votes at {stamp_ns / 1e9:.3f} s do not continue the journaled trial "
+                                          f"({first_ns / 1e9:.3f}-{last_ns / 1e9:.3f} s): starting afresh")
+                self._reset()
+        if stamp_ns in self._voted_stamps:  # sent again (the encoder's votes history after a restart)
+            return
+        self.journal.append(message.data, stamp_ns)
+        self._count(votes)
+        self._last_votes_s = time.monotonic()
+        if time.monotonic() - self._published_s >= 1.0 / self.params.publish_rate_hz:
+            self.publish(final=False)  # at most publish_rate_hz; otherwise the timer sends it
+
+    def _count(self, votes: Votes) -> None:
+        """Add one frame's votes to the tallies."""
         if self.params.novelty and not self._novelty_calibrated:
             self.novelty, self._novelty_calibrated = calibrate_novelty(self.bank, votes.k), True
             if self.novelty is None:
@@ -186,12 +256,10 @@ class AssociationNode(Node):
         for observation in votes.observations:
             self.state.add_votes(observation.new_id, observation.reference_ids, observation.distances)
         self.frames += 1
+        self._voted_stamps.add(votes.stamp_sec * 1_000_000_000 + votes.stamp_nanosec)
         self._stamp = (votes.stamp_sec, votes.stamp_nanosec)
-        self._last_votes_s = time.monotonic()
         self._changed = True
         self._final = False
-        if time.monotonic() - self._published_s >= 1.0 / self.params.publish_rate_hz:
-            self.publish(final=False)  # at most publish_rate_hz; otherwise the timer sends it
 
     def _on_instances(self, message: PointCloud2) -> None:
         try:
@@ -224,6 +292,13 @@ class AssociationNode(Node):
         elif self._changed:  # new votes clear final; a later instance map alone keeps it
             self.publish(final=self._final)
 
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        frames = self.frames
+        self._reset()
+        response.success = True
+        response.message = f"dropped the tallies of {frames} frames"
+        return response
+
     def _on_finalize(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         payload = self.publish(final=True)
         matched = sum(item["reference_id"] is not None for item in payload["objects"])
@@ -251,6 +326,8 @@ class AssociationNode(Node):
             self._changed = False
         self.associations_publisher.publish(String(data=json.dumps(payload)))
         self.markers_publisher.publish(markers)
+        if final and not self._final:
+            self.journal.mark_final()
         self._final = self._final or final
         self._published_s = time.monotonic()
         return payload

@@ -122,9 +122,10 @@ def reliable_qos(depth: int) -> QoSProfile:
                       durability=DurabilityPolicy.VOLATILE)
 
 
-def latched_qos() -> QoSProfile:
-    """Reliable + transient-local, depth 1: a subscriber that joins late still gets the latest message."""
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """Reliable + transient-local, keep last `depth` (1: latched): a subscriber that joins late still gets the
+    latest `depth` messages."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=depth, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 

@@ -23,11 +23,19 @@ from byenc_ros.nodes.common import (
     ProblemLog,
     StartupError,
     declare_parameters,
+    latched_qos,
     reliable_qos,
     spin_nodes,
 )
 from byenc_ros.scene_model import SceneModel
-from byenc_ros.wire import OBSERVATIONS_TOPIC, VOTES_TOPIC, observations_from_cloud, unpack_cloud, votes_payload
+from byenc_ros.wire import (
+    OBSERVATIONS_TOPIC,
+    VOTES_HISTORY,
+    VOTES_TOPIC,
+    observations_from_cloud,
+    unpack_cloud,
+    votes_payload,
+)
 
 PARAMETERS: ParameterTable = {
     "model_dir": ParameterSpec("", "trained scene model directory written by `trainer` (checkpoint + memory bank)"),
@@ -38,7 +46,10 @@ PARAMETERS: ParameterTable = {
                                       "frame, 2 cores)", (0, 256)),
     "observations_topic": ParameterSpec(OBSERVATIONS_TOPIC, "input: per-frame partial observations"),
     "votes_topic": ParameterSpec(VOTES_TOPIC, "output: per-frame neighbour reference ids and distances (JSON)"),
-    "qos_depth": ParameterSpec(50, "history depth of the reliable input and output", QOS_DEPTH_RANGE),
+    "qos_depth": ParameterSpec(50, "history depth of the reliable observations subscription", QOS_DEPTH_RANGE),
+    "votes_history": ParameterSpec(VOTES_HISTORY, "votes messages kept (reliable, transient local) for an "
+                                                  "association node that starts late or restarts mid-trial",
+                                   QOS_DEPTH_RANGE),
     **WARNING_PERIOD_PARAMETER,
 }
 
@@ -58,7 +69,7 @@ class EncoderNode(Node):
         except (CheckpointError, BankError, FileNotFoundError, ValueError) as error:
             raise StartupError(f"encoder: cannot load model_dir {p.model_dir}: {error}") from error
         self.problems = ProblemLog(self, p.warning_period_s)
-        self.votes_publisher = self.create_publisher(String, p.votes_topic, reliable_qos(p.qos_depth))
+        self.votes_publisher = self.create_publisher(String, p.votes_topic, latched_qos(p.votes_history))
         self.create_subscription(PointCloud2, p.observations_topic, self._on_observations, reliable_qos(p.qos_depth))
         self.get_logger().info(f"{p.observations_topic} -> {p.votes_topic}: {len(self.model.bank)} bank entries, "
                                f"{len(self.model.bank.reference_ids)} reference objects, k={p.k}")
