@@ -123,6 +123,73 @@ def stop_all(processes: Sequence[NodeProcess]) -> None:
             process.process.wait()
 
 
+UDP_ONLY_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>udp_only</transport_id><type>UDPv4</type>
+      <sendBufferSize>4194304</sendBufferSize><receiveBufferSize>4194304</receiveBufferSize>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="udp_only" is_default_profile="true">
+    <rtps><userTransports><transport_id>udp_only</transport_id></userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports></rtps>
+  </participant>
+</profiles>
+"""
+
+
+class PrivateHosts:
+    """Linux network namespaces as separate hosts, each with one veth link to a private bridge that lives in a
+    namespace of its own; made here and removed by close() (root only). DDS between them runs over UDP only (no
+    shared memory, no localhost discovery range): as between two computers."""
+
+    def __init__(self, hosts: Sequence[str], work: Path, subnet: str = "10.201.0"):
+        tag = f"byenc{os.getpid() % 100000}"
+        self.hub = f"{tag}hub"
+        self.netns = {host: f"{tag}h{i}" for i, host in enumerate(hosts)}
+        self.addresses = {host: f"{subnet}.{i + 2}" for i, host in enumerate(hosts)}
+        self.profile = work / "udp_only.xml"
+        self.profile.write_text(UDP_ONLY_PROFILE)
+        try:
+            self._ip("netns", "add", self.hub)
+            self._ip("-n", self.hub, "link", "add", "br0", "type", "bridge")
+            self._ip("-n", self.hub, "link", "set", "br0", "up")
+            for i, (host, netns) in enumerate(self.netns.items()):
+                self._ip("netns", "add", netns)
+                self._ip("-n", netns, "link", "set", "lo", "up")
+                self._ip("-n", netns, "link", "add", "eth0", "type", "veth", "peer", "name", f"port{i}", "netns",
+                         self.hub)
+                self._ip("-n", netns, "addr", "add", f"{self.addresses[host]}/24", "dev", "eth0")
+                self._ip("-n", netns, "link", "set", "eth0", "up")
+                self._ip("-n", netns, "route", "add", "224.0.0.0/4", "dev", "eth0")  # DDS discovery multicast
+                self._ip("-n", self.hub, "link", "set", f"port{i}", "master", "br0")
+                self._ip("-n", self.hub, "link", "set", f"port{i}", "up")
+        except BaseException:
+            self.close()
+            raise
+
+    @staticmethod
+    def _ip(*args: str) -> None:
+        subprocess.run(["ip", *args], check=True, capture_output=True, timeout=30)
+
+    def command(self, host: str, command: Sequence[str]) -> list[str]:
+        """The command line run on that host."""
+        return ["ip", "netns", "exec", self.netns[host], *command]
+
+    def environment(self, offset: int) -> dict[str, str]:
+        """ros_environment for installed executables, discovering over the subnet, UDP only."""
+        env = ros_environment(offset, source_tree=False)
+        env.pop("ROS_AUTOMATIC_DISCOVERY_RANGE")
+        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(self.profile)
+        return env
+
+    def close(self) -> None:
+        """Remove every namespace (their links go with them); never raises."""
+        for netns in (*self.netns.values(), self.hub):
+            subprocess.run(["ip", "netns", "del", netns], capture_output=True, timeout=30)
+
+
 def python_module(module: str, *ros_args: str) -> list[str]:
     """Command line of `python -m module --ros-args ...` with this interpreter."""
     return [sys.executable, "-m", module, *(("--ros-args", *ros_args) if ros_args else ())]

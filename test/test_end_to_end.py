@@ -10,6 +10,8 @@ joins afterwards still gets it, and every topic lives in the run's namespace.
 from __future__ import annotations
 
 import json
+import os
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -18,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from ros_helpers import NodeProcess, Probe, environment, installed, ros_environment, stop_all
+from ros_helpers import NodeProcess, PrivateHosts, Probe, environment, installed, ros_environment, stop_all
 
 from byenc_ros.association import Assignment
 from byenc_ros.bag_io import TrialReader
@@ -115,34 +117,41 @@ def wait_for_graph(probe: Probe, expected: dict[str, str], processes: list[NodeP
 
 
 def run_live(install: Path, model: Path, scene: Path, work: Path, setup: Setup,
-             during_play: Callable[[list[NodeProcess], Path], None] | None = None) -> LiveRun:
+             during_play: Callable[[list[NodeProcess], Path], None] | None = None,
+             hosts: PrivateHosts | None = None) -> LiveRun:
     """One live run; during_play(nodes, updates file), called once play has started, may kill and restart nodes
-    (replacing them in the list)."""
-    env = ros_environment(setup.offset, source_tree=False)
+    (replacing them in the list). With hosts, each node runs on the host of its name, play and the listeners on
+    host "player"."""
+    env = ros_environment(setup.offset, source_tree=False) if hosts is None else hosts.environment(setup.offset)
+
+    def on(host: str, command: list[str]) -> list[str]:
+        return command if hosts is None else hosts.command(host, command)
     parameters = [*setup.ros_args(), "--params-file",
                   str(install / "byenc_ros" / "share" / "byenc_ros" / "config" / "byenc.yaml"),
                   *(a for value in (f"model_dir:={model}", *setup.overrides) for a in ("-p", value))]
-    nodes = [NodeProcess(installed(install, name, *parameters), env, work / f"{name}.log")
+    nodes = [NodeProcess(on(name, installed(install, name, *parameters)), env, work / f"{name}.log")
              for name in setup.executables]
     record = work / "updates.jsonl"
-    listener = NodeProcess(installed(install, "listen", "--record", str(record), "--output",
-                                     str(work / "final.json"), "--timeout", "180", *setup.ros_args()),
+    listener = NodeProcess(on("player", installed(install, "listen", "--record", str(record), "--output",
+                                                  str(work / "final.json"), "--timeout", "180", *setup.ros_args())),
                            env, work / "listen.log")
     processes = [*nodes, listener]
+    downstream = [setup.topic(t) for t in ("byenc/observations", "byenc/votes", "byenc/associations")]
     try:
-        with environment(env):
-            probe = Probe("graph_probe")
-            try:
-                wait_for_graph(probe, {setup.topic(setup.pose_topic): "mapper",
-                                       setup.topic("byenc/observations"): "encoder",
-                                       setup.topic("byenc/votes"): "association",
-                                       setup.topic("byenc/associations"): "listen"}, processes)
-                topics = {name for name, _ in probe.node.get_topic_names_and_types()}
-            finally:
-                probe.close()
+        topics: set[str] = set()  # of the graph, seen from here (not from private hosts)
+        if hosts is None:
+            with environment(env):
+                probe = Probe("graph_probe")
+                try:
+                    wait_for_graph(probe, {setup.topic(setup.pose_topic): "mapper", downstream[0]: "encoder",
+                                           downstream[1]: "association", downstream[2]: "listen"}, processes)
+                    topics = {name for name, _ in probe.node.get_topic_names_and_types()}
+                finally:
+                    probe.close()
         play_started_ns = time.time_ns()
-        play = NodeProcess(installed(install, "play", "--bag", str(scene / "new"), "--wait-subscribers", "30",
-                                     "--linger", "0.5", *setup.ros_args()), env, work / "play.log")
+        play = NodeProcess(on("player", installed(install, "play", "--bag", str(scene / "new"), "--wait-subscribers",
+                                                  str(STARTUP_TIMEOUT_S), "--downstream", *downstream, "--linger",
+                                                  "0.5", *setup.ros_args())), env, work / "play.log")
         processes.append(play)
         if during_play is not None:
             during_play(nodes, record)
@@ -150,8 +159,8 @@ def run_live(install: Path, model: Path, scene: Path, work: Path, setup: Setup,
         assert play.wait(120) == 0, play.log()
         play_ended_ns = time.time_ns()
         assert listener.wait(60 + IDLE_TIMEOUT_S) == 0, listener.log() + "\n".join(n.log() for n in nodes)
-        late = NodeProcess(installed(install, "listen", "--output", str(work / "late.json"), "--timeout", "30",
-                                     *setup.ros_args()), env, work / "late.log")
+        late = NodeProcess(on("player", installed(install, "listen", "--output", str(work / "late.json"), "--timeout",
+                                                  "30", *setup.ros_args())), env, work / "late.log")
         processes.append(late)
         assert late.wait(60) == 0, late.log()
         for node in nodes:
@@ -280,6 +289,25 @@ def test_an_association_node_killed_mid_trial_resumes_and_ends_with_the_uninterr
     final = live.records[-1]["payload"]
     assert final["final"] and final["frames"] == offline["frames"] == 50, live.logs
     assert final["stamp"] == offline["stamp"]
+    assert assignment(final) == assignment(offline)
+    assert [(o["new_id"], o["votes"], o["observations"]) for o in final["objects"]] == \
+        [(o["new_id"], o["votes"], o["observations"]) for o in offline["objects"]]
+
+
+def test_nodes_on_three_hosts_and_play_on_a_fourth_give_the_offline_assignment(
+        colcon_install: Path, model: Path, scene: Path, offline: dict, tmp_path: Path):
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces need root")
+    setup = Setup("hosts", ("mapper", "encoder", "association"), TUNED, offset=79)
+    hosts = PrivateHosts(("mapper", "encoder", "association", "player"), tmp_path)
+    try:
+        live = run_live(colcon_install, model, scene, tmp_path, setup, hosts=hosts)
+    finally:
+        hosts.close()
+    assert not any(netns in subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+                   for netns in (*hosts.netns.values(), hosts.hub))  # removed afterwards
+    final = live.records[-1]["payload"]
+    assert final["final"] and final["frames"] == offline["frames"] == 50, live.logs
     assert assignment(final) == assignment(offline)
     assert [(o["new_id"], o["votes"], o["observations"]) for o in final["objects"]] == \
         [(o["new_id"], o["votes"], o["observations"]) for o in offline["objects"]]
