@@ -1,8 +1,11 @@
-"""Pure helpers of the live nodes (no rclpy): warnings throttled per problem kind, and frame checks."""
+"""Pure helpers of the live nodes (no rclpy): warnings throttled per problem kind, frame checks, and the count
+of the frames an input stream showed."""
 
 from __future__ import annotations
 
+import bisect
 import re
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -44,3 +47,51 @@ def frame_problems(frame: Frame) -> list[str]:
     if not (np.isfinite(depth) & (depth > 0)).any():
         return [f"depth is invalid (NaN, inf or 0) at all {int(masked.sum())} masked pixels"]
     return []
+
+
+@dataclass(frozen=True)
+class FrameCounts:
+    """What the mapper saw of a trial: frames with any message (`seen`), frames it mapped and published, and
+    frames missing from the regular stamp sequence (nothing of them arrived)."""
+
+    seen: int
+    mapped: int
+    missing: int
+
+    @property
+    def expected(self) -> int:
+        """Frames the trial had, as far as the stamps tell."""
+        return self.seen + self.missing
+
+
+class FrameLedger:
+    """Distinct frame stamps (within the slop) seen on any frame topic, and the frames mapped. Frames of which
+    nothing arrived are the gaps in the sequence: steps of several frame periods, the period being a low
+    percentile of the steps (robust to jitter and to losing many frames)."""
+
+    PERIOD_PERCENTILE = 25
+
+    def __init__(self, slop_ns: int):
+        self.slop_ns = int(slop_ns)
+        self._stamps: list[int] = []
+        self.mapped = 0
+
+    def see(self, stamp_ns: int) -> None:
+        """A message of a frame arrived."""
+        i = bisect.bisect_left(self._stamps, stamp_ns - self.slop_ns)
+        if i < len(self._stamps) and self._stamps[i] <= stamp_ns + self.slop_ns:
+            return
+        self._stamps.insert(i, int(stamp_ns))
+
+    @property
+    def span_ns(self) -> tuple[int, int] | None:
+        """The first and the last frame stamp seen."""
+        return (self._stamps[0], self._stamps[-1]) if self._stamps else None
+
+    def counts(self) -> FrameCounts:
+        missing = 0
+        if len(self._stamps) >= 3:
+            steps = np.diff(np.asarray(self._stamps, dtype=np.int64))
+            period = float(np.percentile(steps, self.PERIOD_PERCENTILE))
+            missing = int(np.maximum(np.rint(steps / period) - 1, 0).sum())
+        return FrameCounts(len(self._stamps), self.mapped, missing)

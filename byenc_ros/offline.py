@@ -41,6 +41,7 @@ class TrialAssociation:
     places: PlaceChecker
     frames: int = 0
     last_stamp_ns: int = 0
+    frames_dropped: int = 0  # of the trial, never voted on (a bag's frames its reader skipped)
 
 
 def associate_trial(
@@ -101,4 +102,5 @@ def trial_payload(trial: TrialAssociation, method: str, assignment: Assignment, 
                   final: bool = True) -> dict:
     """The associations payload (msg_schemas/associations.schema.json) of a trial's assignment."""
     return associations_payload(trial.state, *ns_to_stamp(trial.last_stamp_ns), final=final, method=method,
-                                assignment=assignment, frames=trial.frames, changes=changes)
+                                assignment=assignment, frames=trial.frames, changes=changes,
+                                frames_dropped=trial.frames_dropped)

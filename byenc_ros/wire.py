@@ -23,6 +23,7 @@ import numpy as np
 from byenc_ros.association import Assignment, AssociationState
 from byenc_ros.conversions import point_fields, read_point_fields
 from byenc_ros.frames import Observation
+from byenc_ros.live import FrameCounts
 from byenc_ros.resources import resource_path
 from byenc_ros.visibility import PlaceEvidence
 
@@ -39,6 +40,7 @@ RESET_SERVICE = "byenc/reset"
 VOTES_HISTORY = 300  # votes messages the encoder keeps for a late or restarted association node (30 s at 10 Hz)
 PLACE_CHECKS_TOPIC = "byenc/place_checks"
 INSTANCE_MERGES_TOPIC = "byenc/instance_merges"
+FRAME_COUNTS_TOPIC = "byenc/frame_counts"
 
 CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "rgb", "instance_id"],
                         "formats": ["<f4", "<f4", "<f4", "<f4", "<u4"],
@@ -46,11 +48,12 @@ CLOUD_DTYPE = np.dtype({"names": ["x", "y", "z", "rgb", "instance_id"],
 CLOUD_FIELDS = point_fields(CLOUD_DTYPE)  # (name, offset, datatype, count)
 CLOUD_POINT_STEP = CLOUD_DTYPE.itemsize
 
-SCHEMA_NAMES = ("associations", "votes", "place_checks", "instance_merges")
+SCHEMA_NAMES = ("associations", "votes", "place_checks", "instance_merges", "frame_counts")
 VOTES_SCHEMA = "byenc_ros/votes/1"
 ASSOCIATIONS_SCHEMA = "byenc_ros/associations/1"
 PLACE_CHECKS_SCHEMA = "byenc_ros/place_checks/1"
 INSTANCE_MERGES_SCHEMA = "byenc_ros/instance_merges/1"
+FRAME_COUNTS_SCHEMA = "byenc_ros/frame_counts/1"
 
 
 def pack_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> np.ndarray:
@@ -277,11 +280,13 @@ def associations_payload(
     assignment: Assignment | None = None,
     frames: int | None = None,
     changes: ChangeReport | None = None,
+    frames_dropped: int | None = None,
 ) -> dict[str, Any]:
     """The associations payload (msg_schemas/associations.schema.json) of an assignment of `state`
     (default: state.assign()). Extra fields: per object "probabilities" (non-zero vote shares); "frames"
-    (frames voted on) when given; with the open-world report of the assignment, per object its status,
-    positions and rigid motion, and the removed / unseen reference ids."""
+    (frames voted on) and "frames_dropped" (frames of the trial that got no votes) when given; with the
+    open-world report of the assignment, per object its status, positions and rigid motion, and the removed /
+    unseen reference ids."""
     if not (isinstance(stamp_sec, int | np.integer) and isinstance(stamp_nanosec, int | np.integer)):
         raise ValueError(f"stamp must be integers, got {stamp_sec!r}, {stamp_nanosec!r}")
     if stamp_sec < 0 or not 0 <= stamp_nanosec < 1_000_000_000:
@@ -314,6 +319,8 @@ def associations_payload(
     }
     if frames is not None:
         payload["frames"] = int(frames)
+    if frames_dropped is not None:
+        payload["frames_dropped"] = int(frames_dropped)
     if changes is not None:
         payload["removed_reference_ids"] = [int(i) for i in changes.removed_reference_ids]
         payload["unseen_reference_ids"] = [int(i) for i in changes.unseen_reference_ids]
@@ -355,3 +362,17 @@ def parse_instance_merges(text: str | bytes) -> tuple[dict[int, int], set[int]]:
     payload = _load_json(text, "instance merges")
     validate(payload, "instance_merges")
     return {int(old): int(new) for old, new in payload["merges"].items()}, set(payload["instances"])
+
+
+def frame_counts_payload(counts: FrameCounts, stamp_ns: int) -> dict[str, Any]:
+    """The frame counts payload (msg_schemas/frame_counts.schema.json) of the mapper's input so far."""
+    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    return {"schema": FRAME_COUNTS_SCHEMA, "stamp": {"sec": sec, "nanosec": nanosec}, "frames_seen": counts.seen,
+            "frames_mapped": counts.mapped, "frames_missing": counts.missing}
+
+
+def parse_frame_counts(text: str | bytes) -> FrameCounts:
+    """Parse and validate a byenc/frame_counts JSON string; PayloadError says what is wrong."""
+    payload = _load_json(text, "frame counts")
+    validate(payload, "frame_counts")
+    return FrameCounts(payload["frames_seen"], payload["frames_mapped"], payload["frames_missing"])

@@ -58,6 +58,8 @@
     camera_frame: "camera_color_optical_frame"
     # output (instance_ids per_frame): merged and kept instances (JSON), latched, with the instance map
     instance_merges_topic: "byenc/instance_merges"
+    # output: frames seen, mapped and missing from the input's stamp sequence (JSON), latched, with the instance map
+    frame_counts_topic: "byenc/frame_counts"
     # bad-input warnings of one kind are shown at most once per this period [s] (range [0.0, 86400.0])
     warning_period_s: 5.0
 
@@ -114,6 +116,8 @@
     place_checks_topic: "byenc/place_checks"
     # input: a per_frame mapper's merged and kept instances
     instance_merges_topic: "byenc/instance_merges"
+    # input: the mapper's frame counts (frames_dropped = frames seen or missing - frames voted on)
+    frame_counts_topic: "byenc/frame_counts"
     # frame id of the markers
     world_frame: "map"
     # history depth of the reliable, transient-local votes subscription (at least the encoder's votes_history: a restarted node gets that many at once) (range [1, 1000])

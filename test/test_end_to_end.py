@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -50,6 +51,7 @@ class Setup:
     offset: int
     namespace: str = ""
     pose_topic: str = "camera/pose"
+    rate: float = 1.0  # of play
 
     def ros_args(self) -> list[str]:
         remaps = ([f"__ns:={self.namespace}"] if self.namespace else []) + \
@@ -151,7 +153,8 @@ def run_live(install: Path, model: Path, scene: Path, work: Path, setup: Setup,
         play_started_ns = time.time_ns()
         play = NodeProcess(on("player", installed(install, "play", "--bag", str(scene / "new"), "--wait-subscribers",
                                                   str(STARTUP_TIMEOUT_S), "--downstream", *downstream, "--linger",
-                                                  "0.5", *setup.ros_args())), env, work / "play.log")
+                                                  "0.5", "--rate", str(setup.rate), *setup.ros_args())), env,
+                           work / "play.log")
         processes.append(play)
         if during_play is not None:
             during_play(nodes, record)
@@ -201,6 +204,7 @@ def test_final_assignment_equals_the_offline_evaluation(live: LiveRun, offline: 
     assert final["final"] and [r["payload"]["final"] for r in live.records].count(True) == 1
     assert final["method"] == offline["method"]
     assert final["frames"] == 50, live.logs  # every frame of the new trial went through the pipeline
+    assert final["frames_dropped"] == 0
     assert final["stamp"] == offline["stamp"]
     assert assignment(final) == assignment(offline)
     assert {o["new_id"]: o["observations"] for o in final["objects"]} == \
@@ -311,3 +315,33 @@ def test_nodes_on_three_hosts_and_play_on_a_fourth_give_the_offline_assignment(
     assert assignment(final) == assignment(offline)
     assert [(o["new_id"], o["votes"], o["observations"]) for o in final["objects"]] == \
         [(o["new_id"], o["votes"], o["observations"]) for o in offline["objects"]]
+
+
+@pytest.mark.parametrize("rate, input_depth", [(3.0, 10), (20.0, 1)], ids=["3x", "20x, input depth 1"])
+def test_a_replay_faster_than_the_nodes_counts_every_frame_it_did_not_vote_on(
+        colcon_install: Path, model: Path, scene: Path, tmp_path: Path, rate: float, input_depth: int):
+    setup = Setup(f"{rate}x", ("mapper", "encoder", "association"), ("device:=cpu", f"input_qos_depth:={input_depth}"),
+                  offset=83, rate=rate)
+    live = run_live(colcon_install, model, scene, tmp_path, setup)  # finishes: nothing crashed or hung
+    final = live.records[-1]["payload"]
+    assert final["final"], live.logs
+    if rate == 3.0:
+        assert final["frames"] + final["frames_dropped"] == 50, live.logs
+    else:  # one message kept per input topic at 20x: frames are lost, and counted, but for any lost before the
+        # first frame that arrived (no stamp tells of them): the mapper's summary says which that was
+        assert final["frames_dropped"] > 0, live.logs
+        span = re.search(r"frames seen \(([0-9.]+)-([0-9.]+) s\)", live.logs)
+        stamps = np.array([frame.stamp_ns for frame in TrialReader(scene / "new")]) / 1e9
+        within = int(((stamps >= float(span[1]) - 0.01) & (stamps <= float(span[2]) + 0.01)).sum())
+        assert final["frames"] + final["frames_dropped"] == within, live.logs
+
+
+def test_an_encoder_killed_mid_trial_comes_back_and_the_frames_it_missed_are_reported_dropped(
+        colcon_install: Path, model: Path, scene: Path, tmp_path: Path):
+    # at half speed (10 s): the restarted encoder (torch, the model: 3-5 s) is back before the trial ends
+    setup = Setup("encoder-restarted", ("mapper", "encoder", "association"), TUNED, offset=89, rate=0.5)
+    live = run_live(colcon_install, model, scene, tmp_path, setup, kill_and_restart("encoder", 10, setup.offset))
+    final = live.records[-1]["payload"]
+    assert final["final"] and final["frames_dropped"] > 0, live.logs  # the encoder holds no state: frames lost
+    assert final["frames"] + final["frames_dropped"] == 50, live.logs
+    assert final["frames"] > 10  # and it voted again once it was back

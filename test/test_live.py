@@ -3,6 +3,8 @@ and the parameter file that lists every node parameter."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import yaml
@@ -18,16 +20,18 @@ from byenc_ros.conversions import (
     stamp_to_ns,
 )
 from byenc_ros.frame_assembly import frame_from_messages
-from byenc_ros.live import WarningThrottle, frame_problems, problem_kind
+from byenc_ros.live import FrameCounts, FrameLedger, WarningThrottle, frame_problems, problem_kind
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes import association_node, encoder_node, mapper_node
 from byenc_ros.resources import resource_path
 from byenc_ros.ros_messages import association_markers, cloud_message, frame_messages, message_class, ros_message
 from byenc_ros.wire import (
     clouds_from_instances,
+    frame_counts_payload,
     instances_cloud,
     observation_cloud,
     observations_from_cloud,
+    parse_frame_counts,
     unpack_cloud,
 )
 
@@ -40,6 +44,22 @@ def test_throttle_holds_back_repeats_of_a_kind_and_counts_them():
     assert throttle.admit("frame 400: pose quaternion is not unit length (norm 3.0000)", 2.0) is None
     assert throttle.admit("frame 500: pose quaternion is not unit length (norm 2.0000)", 5.5) == 2
     assert problem_kind("frame 12: norm 1.25e-3 at -4") == "frame #: norm # at #"
+
+
+def test_the_frame_ledger_counts_frames_seen_once_and_the_gaps_where_nothing_arrived():
+    ledger = FrameLedger(slop_ns=20_000_000)
+    period = 100_000_000
+    rng = np.random.default_rng(4)
+    lost = {5, 6, 7, 20, 33}  # nothing of these frames arrived
+    for frame in range(50):
+        if frame in lost:
+            continue
+        for _ in range(5):  # five topics, stamps jittered within the slop
+            ledger.see(1_000_000_000 + frame * period + int(rng.integers(-5_000_000, 5_000_000)))
+        ledger.mapped += frame % 10 != 0  # some frames were seen but not mapped
+    counts = ledger.counts()
+    assert counts == FrameCounts(seen=45, mapped=45 - 4, missing=5) and counts.expected == 50
+    assert parse_frame_counts(json.dumps(frame_counts_payload(counts, 1_000_000_000))) == counts
 
 
 def test_frame_problems_name_empty_masks_and_unusable_depth():

@@ -72,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
             reader = reader_from_args(parser, args, args.bag)
             frames = tqdm(reader, desc=f"associate {args.bag.name}", unit="frame", disable=args.no_progress)
             trial = associate_trial(model, frames, args.k, map_config_from_args(args))
+            trial.frames_dropped = reader.stats.skipped_total
             novelty = None if args.closed_world else calibrate_novelty(model.bank, args.k)
             registrations = trial_registrations(trial, model.reference_clouds)
             if novelty is None and not args.closed_world:

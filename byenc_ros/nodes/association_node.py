@@ -29,6 +29,7 @@ from byenc_ros.bag_io import WORLD_FRAME
 from byenc_ros.bank import BankError
 from byenc_ros.conversions import ConversionError
 from byenc_ros.journal import VotesJournal, model_key
+from byenc_ros.live import FrameCounts
 from byenc_ros.methods import (
     DEFAULT_METHOD,
     METHODS,
@@ -63,6 +64,7 @@ from byenc_ros.visibility import PlaceEvidence
 from byenc_ros.wire import (
     ASSOCIATIONS_TOPIC,
     FINALIZE_SERVICE,
+    FRAME_COUNTS_TOPIC,
     INSTANCE_MERGES_TOPIC,
     INSTANCES_TOPIC,
     MARKERS_TOPIC,
@@ -74,6 +76,7 @@ from byenc_ros.wire import (
     Votes,
     associations_payload,
     clouds_from_instances,
+    parse_frame_counts,
     parse_instance_merges,
     parse_place_checks,
     parse_votes,
@@ -111,6 +114,8 @@ PARAMETERS: ParameterTable = {
                                                             "old places (removed vs unseen)"),
     "instance_merges_topic": ParameterSpec(INSTANCE_MERGES_TOPIC, "input: a per_frame mapper's merged and kept "
                                                                   "instances"),
+    "frame_counts_topic": ParameterSpec(FRAME_COUNTS_TOPIC, "input: the mapper's frame counts (frames_dropped = "
+                                                            "frames seen or missing - frames voted on)"),
     "world_frame": ParameterSpec(WORLD_FRAME, "frame id of the markers"),
     "qos_depth": ParameterSpec(VOTES_HISTORY, "history depth of the reliable, transient-local votes subscription "
                                               "(at least the encoder's votes_history: a restarted node gets that "
@@ -180,6 +185,8 @@ class AssociationNode(Node):
         self.create_subscription(String, p.place_checks_topic, self._on_place_checks, latched_qos())
         self.instance_merges: tuple[dict[int, int], set[int]] | None = None  # from a per_frame mapper
         self.create_subscription(String, p.instance_merges_topic, self._on_instance_merges, latched_qos())
+        self.frame_counts: FrameCounts | None = None  # the mapper's: frames_dropped is unknown without them
+        self.create_subscription(String, p.frame_counts_topic, self._on_frame_counts, latched_qos())
         self.create_service(Trigger, p.finalize_service, self._on_finalize)
         self.create_service(Trigger, p.reset_service, self._on_reset)
         self.create_timer(1.0 / p.publish_rate_hz, self._on_timer)
@@ -284,6 +291,12 @@ class AssociationNode(Node):
             with self._lock:
                 self.instance_merges, self._changed = merges, True
 
+    def _on_frame_counts(self, message: String) -> None:
+        counts = self._parsed(parse_frame_counts, message, "frame counts")
+        if counts is not None:
+            with self._lock:
+                self.frame_counts, self._changed = counts, True
+
     def _on_timer(self) -> None:
         idle = self._last_votes_s is not None and time.monotonic() - self._last_votes_s >= self.params.idle_timeout_s
         if idle and not self._final:
@@ -319,8 +332,10 @@ class AssociationNode(Node):
                           else method_assignment(self.method, state, self.other, self.params.weight, novel))
             changes = (describe_changes(state, assignment, registrations, self.evidence,
                                         self.params.moved_threshold_m) if final else None)
+            dropped = None if self.frame_counts is None else max(self.frame_counts.expected - self.frames, 0)
             payload = associations_payload(state, *self._stamp, final=final, method=self.method.name,
-                                           assignment=assignment, frames=self.frames, changes=changes)
+                                           assignment=assignment, frames=self.frames, changes=changes,
+                                           frames_dropped=dropped)
             markers = association_markers(payload, self.new_centroids, self.reference_centroids,
                                           self.reference_clouds, self.params.world_frame)
             self._changed = False

@@ -16,10 +16,10 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from byenc_ros.bag_io import CAMERA_FRAME, WORLD_FRAME, TrialTopics
-from byenc_ros.conversions import ConversionError
+from byenc_ros.conversions import ConversionError, stamp_to_ns
 from byenc_ros.frame_assembly import IMAGE_KEYS, MESSAGE_TYPES, FrameAssembler, PoseSourceConfig, image_topic_type
 from byenc_ros.frames import Frame
-from byenc_ros.live import frame_problems
+from byenc_ros.live import FrameCounts, FrameLedger, frame_problems
 from byenc_ros.mapping import INSTANCES_NAME, MAP_DIR, InstanceMap, MapConfig, load_instance_clouds
 from byenc_ros.mask_tracking import INSTANCE_ID_MODES
 from byenc_ros.nodes.common import (
@@ -38,10 +38,12 @@ from byenc_ros.nodes.common import (
 from byenc_ros.ros_messages import cloud_message, message_class
 from byenc_ros.visibility import PlaceChecker, place_config
 from byenc_ros.wire import (
+    FRAME_COUNTS_TOPIC,
     INSTANCE_MERGES_TOPIC,
     INSTANCES_TOPIC,
     OBSERVATIONS_TOPIC,
     PLACE_CHECKS_TOPIC,
+    frame_counts_payload,
     instance_merges_payload,
     instances_cloud,
     observation_cloud,
@@ -96,6 +98,8 @@ PARAMETERS: ParameterTable = {
     "camera_frame": ParameterSpec(CAMERA_FRAME, "frame id of the observations when the colour image has none"),
     "instance_merges_topic": ParameterSpec(INSTANCE_MERGES_TOPIC, "output (instance_ids per_frame): merged and kept "
                                                                   "instances (JSON), latched, with the instance map"),
+    "frame_counts_topic": ParameterSpec(FRAME_COUNTS_TOPIC, "output: frames seen, mapped and missing from the input's "
+                                                            "stamp sequence (JSON), latched, with the instance map"),
     **WARNING_PERIOD_PARAMETER,
 }
 
@@ -120,7 +124,8 @@ class MapperNode(Node):
         keys = poses.synchronised_keys + (("odometry",) if p.pose_source == "odometry" else ())
         self.topics = {key: getattr(p, f"{key}_topic") for key in keys}
         self.received = dict.fromkeys(self.topics, 0)
-        self.frames_mapped = 0
+        self.ledger = FrameLedger(int(round(p.sync_slop_s * 1e9)))
+        self._counts_published: FrameCounts | None = None
         self._last_stamp_ns: int | None = None
         self._map_changed = False
         self.places: PlaceChecker | None = None
@@ -141,12 +146,15 @@ class MapperNode(Node):
         self.instances_publisher = self.create_publisher(PointCloud2, p.instance_map_topic, latched_qos())
         self.merges_publisher = (self.create_publisher(String, p.instance_merges_topic, latched_qos())
                                  if self.instance_map.tracker is not None else None)
+        self.frame_counts_publisher = self.create_publisher(String, p.frame_counts_topic, latched_qos())
         self.create_timer(p.instance_map_period_s, self._publish_instance_map)
         self.get_logger().info(f"mapping {', '.join(self.topics.values())} -> {p.observations_topic}, "
                                f"{p.instance_map_topic}")
 
     def _on_message(self, key: str, message: Any) -> None:
         self.received[key] += 1
+        if key in self.assembler.poses.synchronised_keys:  # a frame's message (not odometry)
+            self.ledger.see(stamp_to_ns(message.header.stamp))
         try:
             result = self.assembler.push(key, message)
         except ConversionError as error:  # a transform that cannot be stored (NaN, non-unit quaternion, loop)
@@ -164,7 +172,7 @@ class MapperNode(Node):
         if self.places is not None:
             self.places.update(frame)
         observations = self.instance_map.integrate(frame)
-        self.frames_mapped += 1
+        self.ledger.mapped += 1
         self._last_stamp_ns = frame.stamp_ns
         self._map_changed = self._map_changed or bool(observations)
         self.observations_publisher.publish(cloud_message(*observation_cloud(observations, frame.T_world_cam),
@@ -175,12 +183,20 @@ class MapperNode(Node):
         Not through the node's logger: after Ctrl-C its context is gone and /rosout cannot take it."""
         received = ", ".join(f"{key} {count}" for key, count in self.received.items())
         dropped = self.assembler.synchronizer.dropped
+        counts, span = self.ledger.counts(), self.ledger.span_ns
+        seen = (f"{counts.seen} frames seen ({span[0] / 1e9:.3f}-{span[1] / 1e9:.3f} s), {counts.missing} missing "
+                "between them, " if span else "")
         rclpy.logging.get_logger("byenc_ros").info(
-            f"{self.get_fully_qualified_name()}: {self.frames_mapped} frames mapped, {dropped} messages dropped by "
+            f"{self.get_fully_qualified_name()}: {seen}{counts.mapped} frames mapped, {dropped} messages dropped by "
             f"the synchroniser, {self.assembler.dropped} frames without a camera pose; messages received: {received}")
         super().destroy_node()
 
     def _publish_instance_map(self) -> None:
+        counts = self.ledger.counts()
+        if counts != self._counts_published:
+            self._counts_published = counts
+            self.frame_counts_publisher.publish(String(data=json.dumps(frame_counts_payload(
+                counts, self._last_stamp_ns or 0))))
         if self.places is not None and self.places.frames != self._place_frames_published:
             self._place_frames_published = self.places.frames
             payload = place_checks_payload(self.places.evidence, self.places.frames, self._last_stamp_ns or 0)
