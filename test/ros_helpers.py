@@ -72,6 +72,7 @@ class NodeProcess:
 
     def __init__(self, command: Sequence[str], env: Mapping[str, str], log_path: Path, cwd: Path = REPO):
         self.command = list(command)
+        self.env = dict(env)
         self.log_path = log_path
         self._log = log_path.open("w")
         self.process = subprocess.Popen(self.command, env=dict(env), cwd=cwd, stdout=self._log,

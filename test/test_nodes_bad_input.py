@@ -350,6 +350,25 @@ def test_finalize_service_publishes_the_final_assignment_and_markers(association
     np.testing.assert_allclose([arrow.points[1].x, arrow.points[1].y, arrow.points[1].z], centre, atol=0.01)
 
 
+def test_reset_service_drops_the_tallies_and_the_journal_and_counting_starts_afresh(association: Harness):
+    probe = association.probe
+    journals = list(Path(association.process.env["ROS_HOME"], "byenc_ros").glob("*.votes.jsonl"))
+    assert len(journals) == 1 and journals[0].read_text().count("byenc_ros/votes/1") >= 1  # the votes so far
+    client = probe.node.create_client(Trigger, "/byenc/reset")
+    assert client.wait_for_service(timeout_sec=TIMEOUT_S)
+    future = client.call_async(Trigger.Request())
+    response = probe.wait_until(lambda: future.done() and future.result(), TIMEOUT_S, "the reset response")
+    assert response.success and response.message.startswith("dropped the tallies of")
+    assert not journals[0].exists() and journals[0].with_name(journals[0].name + ".old").exists()
+    votes = votes_payload(90, 0, 2, [7], np.array([[9, 9]]), np.array([[0.1, 0.2]]), [100])
+    association.publisher.publish(String(data=json.dumps(votes)))
+    payload = probe.wait_until(
+        lambda: [p for p in (json.loads(m.data) for m in association.associations) if p["stamp"]["sec"] == 90],
+        TIMEOUT_S, f"associations after the reset\n{association.process.log()}")[-1]
+    assert payload["frames"] == 1 and [o["new_id"] for o in payload["objects"] if o["votes"]] == [7]
+    assert journals[0].read_text().count("byenc_ros/votes/1") == 1  # a new journal, with this message only
+
+
 @pytest.mark.parametrize("module, parameters, text", [
     ("encoder_node", [], "encoder: parameter model_dir is not set"),
     ("encoder_node", ["model_dir:=/nonexistent/model"], "encoder: cannot load model_dir /nonexistent/model"),
