@@ -144,6 +144,12 @@ class ProblemLog:
             self._logger.warning(message + (f" ({held} more like this not shown)" if held else ""))
 
 
+# The executor wakes at least this often. With executor.spin() (an unbounded wait), an encoder at rest after a
+# trial now and then did not stop on Ctrl-C: its main thread stayed in rcl_wait and rclpy's signal thread never
+# woke it (3 of 6 full test runs). Waking up lets a pending KeyboardInterrupt or a shut-down context end the loop.
+WAKE_PERIOD_S = 0.25
+
+
 def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
                executor_factory: Callable[[], Executor] = SingleThreadedExecutor) -> int:
     """Create the nodes, spin until Ctrl-C or shutdown, clean up; 1 when a node cannot start."""
@@ -156,7 +162,8 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         executor = executor_factory()
         for node in nodes:
             executor.add_node(node)
-        executor.spin()
+        while executor.context.ok():  # not executor.spin(): see WAKE_PERIOD_S
+            executor.spin_once(timeout_sec=WAKE_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except StartupError as error:
