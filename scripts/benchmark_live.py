@@ -1,8 +1,9 @@
 #!/usr/bin/env python3
-"""Live replay benchmark: a 10 Hz trial played at 1x through `pipeline` and through the separate nodes.
+"""Live replay benchmark: a 10 Hz trial played at 1x (or --rate) through `pipeline` and through the separate nodes.
 
-Per mode: fraction of frames that reached the association tally, real-time factor (time the frames took to be
-published / time their tallies took to arrive: below 1 the nodes fall behind), frame -> tally latency
+Per mode: fraction of frames that reached the association tally, the final payload's frames_dropped, each
+process's resident memory (at the start of the replay, its peak, at the end), real-time factor (time the frames
+took to be published / time their tallies took to arrive: below 1 the nodes fall behind), frame -> tally latency
 (p50/p95, from the moment the frame's pose was published to the first /byenc/associations update that counts
 it), the same split per stage (mapper: pose -> observations, encoder: observations -> votes, association:
 votes -> update), and CPU use per process (100 % = one core) over the replay. Example:
@@ -126,7 +127,7 @@ def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Path) -> dict:
+def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Path, rate: float) -> dict:
     bag_stamps = [stamp_to_ns(m.decode().header.stamp) for m in iter_bag_messages(scene / "new", ["/camera/pose"])]
     parameters = ["--ros-args", "--params-file", str(REPO / "config" / "byenc.yaml"), "-p", f"model_dir:={model}",
                   "-p", "device:=cpu", "-p", f"idle_timeout_s:={IDLE_TIMEOUT_S}"]
@@ -146,12 +147,15 @@ def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Pat
         cpu_before = {name: cpu_seconds(h) for name, h in handles.items()}
         started = time.monotonic()
         play = subprocess.Popen([sys.executable, "-m", "byenc_ros.cli.play", "--bag", str(scene / "new"),
-                                 "--wait-subscribers", "30", "--linger", "0.5"], env=env,
+                                 "--wait-subscribers", "30", "--linger", "0.5", "--rate", str(rate)], env=env,
                                 stdout=(logs / f"{mode}_play.log").open("w"), stderr=subprocess.STDOUT)
         play_handle = psutil.Process(play.pid)
         play_cpu = 0.0
+        rss = {name: [h.memory_info().rss] for name, h in handles.items()}
         while play.poll() is None:
             play_cpu = cpu_seconds(play_handle)
+            for name, h in handles.items():
+                rss[name].append(h.memory_info().rss)
             time.sleep(0.1)
         played_s = time.monotonic() - started
         deadline = time.monotonic() + 120
@@ -160,13 +164,17 @@ def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Pat
                 raise RuntimeError(f"{mode}: no final associations message; see {logs}")
             time.sleep(0.1)
         cpu = {name: cpu_seconds(h) - cpu_before[name] for name, h in handles.items()}
+        for name, h in handles.items():
+            rss[name].append(h.memory_info().rss)
     finally:
         for process in processes.values():
             process.send_signal(signal.SIGINT)
         for process in processes.values():
             process.wait(timeout=30)
         recorder.close()
-    return summarise(recorder.arrivals, bag_stamps, cpu, play_cpu, played_s)
+    return {**summarise(recorder.arrivals, bag_stamps, cpu, play_cpu, played_s),
+            "rss_mb": {name: (values[0] / 2**20, max(values) / 2**20, values[-1] / 2**20)
+                       for name, values in rss.items()}}
 
 
 def summarise(arrivals: Arrivals, bag_stamps: list[int], cpu: dict[str, float], play_cpu: float,
@@ -191,7 +199,8 @@ def summarise(arrivals: Arrivals, bag_stamps: list[int], cpu: dict[str, float], 
     tally_span = tally_at[counted[-1]] - tally_at[counted[0]] if len(counted) > 1 else float("nan")
     window = played_s + IDLE_TIMEOUT_S
     return {
-        "frames": len(bag_stamps), "processed": final["frames"], "missed_by_recorder": len(bag_stamps) - len(stamps),
+        "frames": len(bag_stamps), "processed": final["frames"], "dropped": final.get("frames_dropped"),
+        "missed_by_recorder": len(bag_stamps) - len(stamps),
         "realtime": publish_span / tally_span if tally_span > 0 else float("nan"),
         "p50": 1e3 * percentile(total, 50), "p95": 1e3 * percentile(total, 95),
         "mapper_p50": 1e3 * percentile(mapper, 50), "mapper_p95": 1e3 * percentile(mapper, 95),
@@ -211,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=11, help="scene seed")
     parser.add_argument("--train-iterations", type=int, default=50, help="training iterations of the model")
     parser.add_argument("--modes", nargs="+", choices=sorted(MODES), default=["pipeline", "separate"])
+    parser.add_argument("--rate", type=float, default=1.0, help="replay speed (play --rate)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/byenc_benchmark_live"),
                         help="cache of the simulated scene and the model, and the node logs")
     parser.add_argument("--domain", type=int, default=1 + os.getpid() % 100, help="ROS_DOMAIN_ID")
@@ -222,8 +232,9 @@ def main(argv: list[str] | None = None) -> int:
            "PYTHONPATH": os.pathsep.join(p for p in (str(REPO), os.environ.get("PYTHONPATH")) if p)}
     os.environ.update({k: env[k] for k in ("ROS_DOMAIN_ID", "ROS_AUTOMATIC_DISCOVERY_RANGE", "RMW_IMPLEMENTATION")})
     use_fastdds_profile()  # the recorder, like the nodes and play
-    print(f"{args.frames} frames {args.width}x{args.height} at 10 Hz, replayed at 1x on {psutil.cpu_count()} CPUs")
-    results = {mode: run_mode(mode, scene, model, env, args.work) for mode in args.modes}
+    print(f"{args.frames} frames {args.width}x{args.height} at 10 Hz, replayed at {args.rate:g}x on "
+          f"{psutil.cpu_count()} CPUs")
+    results = {mode: run_mode(mode, scene, model, env, args.work, args.rate) for mode in args.modes}
     header = (f"{'mode':<9} {'processed':>10} {'realtime':>9} {'lat p50':>8} {'lat p95':>8} {'mapper':>13} "
               f"{'encoder':>13} {'assoc':>13}  cpu % of one core")
     print(header)
@@ -235,7 +246,9 @@ def main(argv: list[str] | None = None) -> int:
     for mode, r in results.items():
         print(f"{mode}: frames in the bag / observations / votes / counted by association: "
               + " / ".join(map(str, r["counts"])) + f"; latency of the {r['frames'] - r['missed_by_recorder']} "
-              "frames whose publication the benchmark saw")
+              f"frames whose publication the benchmark saw; frames_dropped {r['dropped']}")
+        print(f"{mode}: resident memory MB (replay start / peak / end): " + ", ".join(
+            f"{name} {first:.0f} / {peak:.0f} / {last:.0f}" for name, (first, peak, last) in r["rss_mb"].items()))
     print("stage columns: p50/p95 ms; latencies from the pose's publication; an update is sent at most at "
           "publish_rate_hz")
     return 0
