@@ -172,10 +172,13 @@ class AssociationNode(Node):
         self.markers_publisher = self.create_publisher(MarkerArray, p.markers_topic, latched_qos())
         self.journal = VotesJournal(self._journal_path(p.state_dir), model_key(Path(p.model_dir) / BANK_NAME))
         self._resumed_trial: tuple[int, int] | None = None  # (first, last) stamp ns of a resumed journal
-        if p.resume:
-            self._resume()
-        else:
-            self.journal.set_aside()
+        try:
+            if p.resume:
+                self._resume()
+            else:
+                self.journal.set_aside()
+        except OSError as error:
+            self.get_logger().warning(f"votes journal {self.journal.path}: {error}; starting afresh")
         self.create_subscription(String, p.votes_topic, self._on_votes, latched_qos(p.qos_depth))
         # Scoring a new instance map (A_other) takes 50-100 ms; in its own callback group (and executor thread)
         # it does not hold up the votes. _lock guards what it hands over.
@@ -248,7 +251,11 @@ class AssociationNode(Node):
                 self._reset()
         if stamp_ns in self._voted_stamps:  # sent again (the encoder's votes history after a restart)
             return
-        self.journal.append(message.data, stamp_ns)
+        try:
+            self.journal.append(message.data, stamp_ns)
+        except OSError as error:  # a full disk or a read-only state_dir: count anyway, say so
+            self.problems.warn(f"votes journal {self.journal.path}: {error}; counting without it (a restart loses "
+                               "these votes)")
         self._count(votes)
         self._last_votes_s = time.monotonic()
         if time.monotonic() - self._published_s >= 1.0 / self.params.publish_rate_hz:
