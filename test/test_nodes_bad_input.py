@@ -32,6 +32,7 @@ from visualization_msgs.msg import MarkerArray
 from byenc_ros.bank import MemoryBank
 from byenc_ros.conversions import image_message_fields, stamp_to_ns
 from byenc_ros.frame_assembly import MESSAGE_TYPES
+from byenc_ros.journal import VotesJournal, model_key
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes.common import latched_qos, reliable_qos
 from byenc_ros.ros_messages import cloud_message, frame_messages, message_class, ros_message
@@ -367,6 +368,35 @@ def test_reset_service_drops_the_tallies_and_the_journal_and_counting_starts_afr
         TIMEOUT_S, f"associations after the reset\n{association.process.log()}")[-1]
     assert payload["frames"] == 1 and [o["new_id"] for o in payload["objects"] if o["votes"]] == [7]
     assert journals[0].read_text().count("byenc_ros/votes/1") == 1  # a new journal, with this message only
+
+
+@pytest.mark.parametrize("next_sec, frames", [(12, 3), (5000, 1)], ids=["the trial goes on", "another trial"])
+def test_a_restarted_association_node_resumes_its_journal_only_while_the_trial_goes_on(
+        probe: Probe, ros_env: dict[str, str], model_dir: Path, tmp_path: Path, next_sec: int, frames: int):
+    state, namespace = tmp_path / "state", f"/resume_{next_sec}"
+    journal = VotesJournal(state / f"resume_{next_sec}.resumed_association.votes.jsonl",  # the node's full name
+                           model_key(model_dir / BANK_NAME))
+    for sec in (10, 11):  # what a node killed after two frames left
+        journal.append(json.dumps(votes_payload(sec, 0, 2, [7], np.array([[9, 9]]), np.array([[0.1, 0.2]]), [100])),
+                       sec * 10**9)
+    process = _node("byenc_ros.nodes.association_node", "resumed_association", ros_env, model_dir, tmp_path,
+                    "-r", "__node:=resumed_association", "-r", f"__ns:={namespace}", "-p", f"state_dir:={state}",
+                    "-p", "idle_timeout_s:=600.0")
+    try:
+        harness = Harness(probe, process, "resumed_association")
+        publisher = probe.node.create_publisher(String, f"{namespace}/byenc/votes", latched_qos(VOTES_HISTORY))
+        associations = probe.record(String, f"{namespace}/byenc/associations", latched_qos())
+        harness.wait_for_subscribers([publisher])
+        votes = votes_payload(next_sec, 0, 2, [7], np.array([[27, 9]]), np.array([[0.1, 0.2]]), [100])
+        publisher.publish(String(data=json.dumps(votes)))
+        payload = probe.wait_until(
+            lambda: [p for p in (json.loads(m.data) for m in associations) if p["stamp"]["sec"] == next_sec],
+            TIMEOUT_S, f"associations after the votes\n{process.log()}")[-1]
+        assert payload["frames"] == frames, process.log()
+        assert ("resumed 2 frames" in process.log()) and (("do not continue" in process.log()) == (frames == 1))
+        assert process.interrupt() == 0, process.log()
+    finally:
+        stop_all([process])
 
 
 @pytest.mark.parametrize("module, parameters, text", [
