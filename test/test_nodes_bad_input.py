@@ -399,6 +399,31 @@ def test_a_restarted_association_node_resumes_its_journal_only_while_the_trial_g
         stop_all([process])
 
 
+def test_a_fresh_association_node_does_not_count_votes_published_before_it_started(
+        probe: Probe, ros_env: dict[str, str], model_dir: Path, tmp_path: Path):
+    namespace = "/fresh_start"
+    publisher = probe.node.create_publisher(String, f"{namespace}/byenc/votes", latched_qos(VOTES_HISTORY))
+    for sec in (20, 21):  # an earlier run's votes, still in the (encoder's) transient-local history
+        publisher.publish(String(data=json.dumps(votes_payload(sec, 0, 2, [7], np.array([[9, 9]]),
+                                                               np.array([[0.1, 0.2]]), [100]))))
+    process = _node("byenc_ros.nodes.association_node", "fresh_association", ros_env, model_dir, tmp_path,
+                    "-r", "__node:=fresh_association", "-r", f"__ns:={namespace}", "-p",
+                    f"state_dir:={tmp_path / 'state'}", "-p", "idle_timeout_s:=600.0")
+    try:
+        harness = Harness(probe, process, "fresh_association")
+        associations = probe.record(String, f"{namespace}/byenc/associations", latched_qos())
+        harness.wait_for_subscribers([publisher])
+        publisher.publish(String(data=json.dumps(votes_payload(30, 0, 2, [8], np.array([[27, 27]]),
+                                                               np.array([[0.1, 0.2]]), [100]))))
+        payload = probe.wait_until(
+            lambda: [p for p in (json.loads(m.data) for m in associations) if p["stamp"]["sec"] == 30],
+            TIMEOUT_S, f"associations after the new votes\n{process.log()}")[-1]
+        assert payload["frames"] == 1 and [o["new_id"] for o in payload["objects"] if o["votes"]] == [8]
+        assert process.interrupt() == 0, process.log()
+    finally:
+        stop_all([process])
+
+
 @pytest.mark.parametrize("module, parameters, text", [
     ("encoder_node", [], "encoder: parameter model_dir is not set"),
     ("encoder_node", ["model_dir:=/nonexistent/model"], "encoder: cannot load model_dir /nonexistent/model"),

@@ -160,6 +160,8 @@ class AssociationNode(Node):
         self.problems = ProblemLog(self, p.warning_period_s)
         self.frames = 0
         self._voted_stamps: set[int] = set()  # ns of the votes counted: a message received twice counts once
+        self._started_ns = time.time_ns()
+        self._resumed = False  # whether the tallies go on from a journal (then older votes are welcome)
         self.other: ScoreMatrix | None = None
         self.new_clouds: dict[int, np.ndarray] = {}
         self.new_centroids: dict[int, np.ndarray] = {}
@@ -223,16 +225,17 @@ class AssociationNode(Node):
                 self._reset()
                 return
         self._resumed_trial = (contents.trial_ns, max(self._voted_stamps, default=contents.trial_ns))
+        self._resumed = True
         self.get_logger().info(f"resumed {self.frames} frames of votes from {self.journal.path}")
 
     def _reset(self) -> None:
         """Drop the tallies and the journal (kept as *.old)."""
         self.journal.set_aside()
         self.state = AssociationState(self.state.reference_ids)
-        self.frames, self._voted_stamps, self._resumed_trial = 0, set(), None
+        self.frames, self._voted_stamps, self._resumed_trial, self._resumed = 0, set(), None, False
         self._stamp, self._last_votes_s, self._final, self._changed = (0, 0), None, False, True
 
-    def _on_votes(self, message: String) -> None:
+    def _on_votes(self, message: String, info: dict[str, Any]) -> None:
         votes = self._parsed(parse_votes, message, "votes message")
         if votes is None:
             return
@@ -251,6 +254,8 @@ class AssociationNode(Node):
                 self._reset()
         if stamp_ns in self._voted_stamps:  # sent again (the encoder's votes history after a restart)
             return
+        if not self._resumed and info["source_timestamp"] < self._started_ns:
+            return  # the encoder's history of a run before this node started, with no journal to go on from
         try:
             self.journal.append(message.data, stamp_ns)
         except OSError as error:  # a full disk or a read-only state_dir: count anyway, say so
