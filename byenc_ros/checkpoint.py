@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from byenc_ros.encoders import ProjectionHead, build_encoder
+from byenc_ros.encoders import ProjectionHead, build_encoder, fold_batchnorm
 from byenc_ros.preprocess import preprocess_batch
 
 CHECKPOINT_FORMAT = "byenc_ros/encoder-checkpoint/1"
@@ -136,7 +136,7 @@ class EmbeddingModel:
         self, encoder: nn.Module, num_points: int, voxel_size: float, l2_normalize: bool, device: str = "auto"
     ) -> None:
         self.device = resolve_device(device)
-        self.encoder = encoder.to(self.device).eval()
+        self.encoder = fold_batchnorm(encoder.to(self.device).eval())
         self.num_points = num_points
         self.voxel_size = voxel_size
         self.l2_normalize = l2_normalize

@@ -7,6 +7,7 @@ layers run channels-last as Linear on (B * N, C), which measured ~20 % faster on
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 
 import torch
@@ -130,6 +131,37 @@ class ProjectionHead(nn.Module):
 
 
 ARCHITECTURES: dict[str, type[nn.Module]] = {"pointnet": PointNet, "dgcnn": DGCNN}
+
+
+def _folded_linear(linear: nn.Linear, norm: nn.BatchNorm1d) -> nn.Linear:
+    """One Linear computing norm(linear(x)) with the norm's running statistics (eval mode)."""
+    scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
+    folded = nn.Linear(linear.in_features, linear.out_features, bias=True, device=linear.weight.device,
+                       dtype=linear.weight.dtype)
+    bias = linear.bias if linear.bias is not None else torch.zeros_like(norm.running_mean)
+    folded.weight.copy_(linear.weight * scale[:, None])
+    folded.bias.copy_((bias - norm.running_mean) * scale + norm.bias)
+    return folded
+
+
+def fold_batchnorm(module: nn.Module) -> nn.Module:
+    """An eval-mode copy in which each Linear followed by a BatchNorm1d (in any nn.Sequential) is one Linear:
+    the same function up to float rounding, without the normalisation pass over every point's features."""
+    folded = copy.deepcopy(module).eval()
+    with torch.no_grad():
+        for sequential in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
+            layers, kept = list(sequential), []
+            while layers:
+                layer = layers.pop(0)
+                if (isinstance(layer, nn.Linear) and layers and isinstance(layers[0], nn.BatchNorm1d)
+                        and layers[0].affine and layers[0].running_mean is not None):
+                    layer = _folded_linear(layer, layers.pop(0))
+                kept.append(layer)
+            for index in range(len(sequential) - 1, -1, -1):
+                del sequential[index]
+            for layer in kept:
+                sequential.append(layer)
+    return folded
 
 
 def build_encoder(arch: str, **kwargs: object) -> nn.Module:

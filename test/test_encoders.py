@@ -12,7 +12,7 @@ from scipy.spatial import cKDTree
 from synthetic_shapes import make_scene
 
 from byenc_ros.checkpoint import CheckpointError, EmbeddingModel, EncoderCheckpoint
-from byenc_ros.encoders import DGCNN, EdgeConv, PointNet, ProjectionHead, build_encoder, knn_indices
+from byenc_ros.encoders import DGCNN, EdgeConv, PointNet, ProjectionHead, build_encoder, fold_batchnorm, knn_indices
 from byenc_ros.preprocess import augment, preprocess_batch, preprocess_points
 
 
@@ -116,6 +116,26 @@ def test_dgcnn_shapes_with_k10_and_permutation_invariance():
     assert out.shape == (2, 128)
     torch.testing.assert_close(model(points[:, torch.randperm(100)]), out, atol=1e-5, rtol=1e-5)
     assert build_encoder("dgcnn", width=32, k=5)(points).shape == (2, 128)
+
+
+@pytest.mark.parametrize("arch", ["pointnet", "dgcnn"])
+def test_folding_batchnorm_into_the_linear_layers_keeps_the_embeddings(arch: str):
+    torch.manual_seed(0)
+    encoder = build_encoder(arch)
+    encoder.train()
+    with torch.no_grad():  # running statistics other than the initial 0 / 1
+        for _ in range(3):
+            encoder(torch.randn(8, 128, 6) * 2.0 + 0.5)
+    encoder.eval()
+    folded = fold_batchnorm(encoder)
+    points = torch.randn(5, 128, 6)
+    with torch.inference_mode():
+        expected, got = encoder(points), folded(points)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
+    sequential_norms = [layer for m in folded.modules() if isinstance(m, torch.nn.Sequential) for layer in m
+                        if isinstance(layer, torch.nn.BatchNorm1d)]
+    assert not sequential_norms
+    assert any(isinstance(m, torch.nn.BatchNorm1d) for m in encoder.modules())  # the original is left as it was
 
 
 def test_knn_indices_match_a_kd_tree():
