@@ -133,28 +133,40 @@ class ProjectionHead(nn.Module):
 ARCHITECTURES: dict[str, type[nn.Module]] = {"pointnet": PointNet, "dgcnn": DGCNN}
 
 
-def _folded_linear(linear: nn.Linear, norm: nn.BatchNorm1d) -> nn.Linear:
-    """One Linear computing norm(linear(x)) with the norm's running statistics (eval mode)."""
+def _folded_linear(linear: nn.Linear, norm: nn.BatchNorm1d, shift: bool = True) -> nn.Linear:
+    """One Linear computing norm(linear(x)) with the norm's running statistics (eval mode); shift=False: only its
+    scale (for the second of two summed maps, the first taking the shift)."""
     scale = norm.weight / torch.sqrt(norm.running_var + norm.eps)
-    folded = nn.Linear(linear.in_features, linear.out_features, bias=True, device=linear.weight.device,
-                       dtype=linear.weight.dtype)
-    bias = linear.bias if linear.bias is not None else torch.zeros_like(norm.running_mean)
+    folded = nn.Linear(linear.in_features, linear.out_features, bias=shift or linear.bias is not None,
+                       device=linear.weight.device, dtype=linear.weight.dtype)
     folded.weight.copy_(linear.weight * scale[:, None])
-    folded.bias.copy_((bias - norm.running_mean) * scale + norm.bias)
+    if shift:
+        bias = linear.bias if linear.bias is not None else torch.zeros_like(norm.running_mean)
+        folded.bias.copy_((bias - norm.running_mean) * scale + norm.bias)
+    elif linear.bias is not None:
+        folded.bias.copy_(linear.bias * scale)
     return folded
 
 
+def _foldable(norm: nn.Module) -> bool:
+    return isinstance(norm, nn.BatchNorm1d) and norm.affine and norm.running_mean is not None
+
+
 def fold_batchnorm(module: nn.Module) -> nn.Module:
-    """An eval-mode copy in which each Linear followed by a BatchNorm1d (in any nn.Sequential) is one Linear:
-    the same function up to float rounding, without the normalisation pass over every point's features."""
+    """An eval-mode copy in which each Linear followed by a BatchNorm1d (in any nn.Sequential) is one Linear,
+    and each EdgeConv's BatchNorm is folded into its two Linears (the norm of a sum of two linear maps): the same
+    function up to float rounding, without the normalisation passes over every point's (and edge's) features."""
     folded = copy.deepcopy(module).eval()
     with torch.no_grad():
+        for edge in [m for m in folded.modules() if isinstance(m, EdgeConv) and _foldable(m.norm)]:
+            edge.center = _folded_linear(edge.center, edge.norm)
+            edge.neighbor = _folded_linear(edge.neighbor, edge.norm, shift=False)
+            edge.norm = nn.Identity()
         for sequential in [m for m in folded.modules() if isinstance(m, nn.Sequential)]:
             layers, kept = list(sequential), []
             while layers:
                 layer = layers.pop(0)
-                if (isinstance(layer, nn.Linear) and layers and isinstance(layers[0], nn.BatchNorm1d)
-                        and layers[0].affine and layers[0].running_mean is not None):
+                if isinstance(layer, nn.Linear) and layers and _foldable(layers[0]):
                     layer = _folded_linear(layer, layers.pop(0))
                 kept.append(layer)
             for index in range(len(sequential) - 1, -1, -1):

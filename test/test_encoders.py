@@ -132,9 +132,7 @@ def test_folding_batchnorm_into_the_linear_layers_keeps_the_embeddings(arch: str
     with torch.inference_mode():
         expected, got = encoder(points), folded(points)
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-5)
-    sequential_norms = [layer for m in folded.modules() if isinstance(m, torch.nn.Sequential) for layer in m
-                        if isinstance(layer, torch.nn.BatchNorm1d)]
-    assert not sequential_norms
+    assert not any(isinstance(m, torch.nn.BatchNorm1d) for m in folded.modules())
     assert any(isinstance(m, torch.nn.BatchNorm1d) for m in encoder.modules())  # the original is left as it was
 
 
