@@ -172,23 +172,16 @@ def iter_bag_messages(path: Path, topics: Iterable[str] | None = None,
     wanted = None if topics is None else list(topics)
     for file in mcap_files(path):
         with file.open("rb") as stream:
-            if _summary(file, stream) is not None:
-                messages = make_reader(stream).iter_messages(topics=wanted, log_time_order=True)
-                try:
-                    for schema, channel, message in messages:
-                        if schema is not None:
-                            yield BagMessage(channel.topic, schema.name, message.log_time, message.data)
-                except READ_ERRORS as error:
-                    raise BagError(f"{file}: damaged ({type(error).__name__}: {error})") from None
-                continue
+            whole = _summary(file, stream) is not None  # else cut off: read linearly, in recorded order
+            reader = make_reader(stream) if whole else NonSeekingReader(stream)
             try:
-                for schema, channel, message in NonSeekingReader(stream).iter_messages(topics=wanted,
-                                                                                       log_time_order=False):
+                for schema, channel, message in reader.iter_messages(topics=wanted, log_time_order=whole):
                     if schema is not None:
                         yield BagMessage(channel.topic, schema.name, message.log_time, message.data)
-            except READ_ERRORS:
-                pass
-            if cut_offs is not None:
+            except READ_ERRORS as error:  # a cut-off file ends here; a whole one is damaged
+                if whole:
+                    raise BagError(f"{file}: damaged ({type(error).__name__}: {error})") from None
+            if not whole and cut_offs is not None:
                 cut_offs.append(f"{file.name} ({file.stat().st_size} bytes) is cut off (no summary or footer): "
                                 "read up to its last complete record")
 

@@ -21,7 +21,7 @@ import jsonschema
 import numpy as np
 
 from byenc_ros.association import Assignment, AssociationState
-from byenc_ros.conversions import point_fields, read_point_fields
+from byenc_ros.conversions import ns_to_stamp, point_fields, read_point_fields
 from byenc_ros.frames import Observation
 from byenc_ros.live import FrameCounts
 from byenc_ros.resources import resource_path
@@ -182,6 +182,10 @@ class Votes:
     k: int
     observations: tuple[ObservationVotes, ...]
 
+    @property
+    def stamp_ns(self) -> int:
+        return self.stamp_sec * 1_000_000_000 + self.stamp_nanosec
+
 
 def votes_payload(
     stamp_sec: int,
@@ -334,10 +338,15 @@ def parse_associations(text: str | bytes) -> dict[str, Any]:
     return payload
 
 
+def _stamp_field(stamp_ns: int) -> dict[str, int]:
+    """A payload's "stamp": {"sec", "nanosec"} of integer nanoseconds."""
+    sec, nanosec = ns_to_stamp(stamp_ns)
+    return {"sec": sec, "nanosec": nanosec}
+
+
 def place_checks_payload(evidence: PlaceEvidence, frames: int, stamp_ns: int) -> dict[str, Any]:
     """The place checks payload (msg_schemas/place_checks.schema.json) of the evidence so far."""
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    return {"schema": PLACE_CHECKS_SCHEMA, "stamp": {"sec": sec, "nanosec": nanosec}, "frames": int(frames),
+    return {"schema": PLACE_CHECKS_SCHEMA, "stamp": _stamp_field(stamp_ns), "frames": int(frames),
             **evidence.to_payload()}
 
 
@@ -350,8 +359,7 @@ def parse_place_checks(text: str | bytes) -> PlaceEvidence:
 
 def instance_merges_payload(merges: dict[int, int], instances: list[int], stamp_ns: int) -> dict[str, Any]:
     """The instance merges payload (msg_schemas/instance_merges.schema.json) of a per-frame map."""
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    return {"schema": INSTANCE_MERGES_SCHEMA, "stamp": {"sec": sec, "nanosec": nanosec},
+    return {"schema": INSTANCE_MERGES_SCHEMA, "stamp": _stamp_field(stamp_ns),
             "merges": {str(old): int(new) for old, new in sorted(merges.items())},
             "instances": sorted(int(i) for i in instances)}
 
@@ -366,8 +374,7 @@ def parse_instance_merges(text: str | bytes) -> tuple[dict[int, int], set[int]]:
 
 def frame_counts_payload(counts: FrameCounts, stamp_ns: int) -> dict[str, Any]:
     """The frame counts payload (msg_schemas/frame_counts.schema.json) of the mapper's input so far."""
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
-    return {"schema": FRAME_COUNTS_SCHEMA, "stamp": {"sec": sec, "nanosec": nanosec}, "frames_seen": counts.seen,
+    return {"schema": FRAME_COUNTS_SCHEMA, "stamp": _stamp_field(stamp_ns), "frames_seen": counts.seen,
             "frames_mapped": counts.mapped, "frames_missing": counts.missing}
 
 

@@ -244,7 +244,7 @@ class AssociationNode(Node):
             self.problems.warn(f"votes {votes.stamp_sec}.{votes.stamp_nanosec:09d} name reference ids {unknown} "
                                "that the model does not have (encoder and association use other models?), skipped")
             return
-        stamp_ns = votes.stamp_sec * 1_000_000_000 + votes.stamp_nanosec
+        stamp_ns = votes.stamp_ns
         if self._resumed_trial is not None:  # the first votes after a resume say whether the trial goes on
             first_ns, last_ns = self._resumed_trial
             self._resumed_trial = None
@@ -275,7 +275,7 @@ class AssociationNode(Node):
         for observation in votes.observations:
             self.state.add_votes(observation.new_id, observation.reference_ids, observation.distances)
         self.frames += 1
-        self._voted_stamps.add(votes.stamp_sec * 1_000_000_000 + votes.stamp_nanosec)
+        self._voted_stamps.add(votes.stamp_ns)
         self._stamp = (votes.stamp_sec, votes.stamp_nanosec)
         self._changed = True
         self._final = False
