@@ -124,7 +124,7 @@ class MapperNode(Node):
         keys = poses.synchronised_keys + (("odometry",) if p.pose_source == "odometry" else ())
         self.topics = {key: getattr(p, f"{key}_topic") for key in keys}
         self.received = dict.fromkeys(self.topics, 0)
-        self.ledger = FrameLedger(int(round(p.sync_slop_s * 1e9)))
+        self.ledger = FrameLedger(self.assembler.synchronizer.slop_ns)
         self._counts_published: FrameCounts | None = None
         self._last_stamp_ns: int | None = None
         self._map_changed = False
