@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from byenc_ros.allocator import reuse_freed_memory
 from byenc_ros.encoders import ProjectionHead, build_encoder, fold_batchnorm
 from byenc_ros.preprocess import preprocess_batch
 
@@ -129,12 +130,13 @@ class EmbeddingModel:
     """A trained encoder in eval mode: raw observations in, (n, embed_dim) float32 embeddings out.
 
     `l2_normalize` (stored in the checkpoint) says whether rows are unit length; the memory bank and
-    the queries both come from `embed`, so they always match.
+    the queries both come from `embed`, so they always match. Switches the process to `reuse_freed_memory`.
     """
 
     def __init__(
         self, encoder: nn.Module, num_points: int, voxel_size: float, l2_normalize: bool, device: str = "auto"
     ) -> None:
+        reuse_freed_memory()
         self.device = resolve_device(device)
         self.encoder = fold_batchnorm(encoder.to(self.device).eval())
         self.num_points = num_points

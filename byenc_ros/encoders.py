@@ -3,11 +3,18 @@
 Both backbones take (B, N, 6) XYZ+RGB batches and return the (B, 128) representation used for the
 memory bank; the projection head (128 -> 256 -> 32) is used only by the contrastive loss. Point-wise
 layers run channels-last as Linear on (B * N, C), which measured ~20 % faster on CPU than Conv1d(k=1).
+
+PointNet's widest layer (128 -> 1024 per point, then BatchNorm and the max-pool) is never formed as a
+(B, N, 1024) tensor with a gradient: `max_pooled_linear` takes the max of the matrix product in cache-sized
+chunks and sends the gradient back only through each channel's winning point, and in training the
+BatchNorm statistics of that layer come from the mean and covariance of its 128-wide input. The same
+function and gradients as Linear -> BatchNorm1d -> max (to float rounding), 2-3x faster per step on CPU.
 """
 
 from __future__ import annotations
 
 import copy
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -30,9 +37,124 @@ class PointwiseMLP(nn.Module):
         self.layers = nn.Sequential(*(layers if last_relu else layers[:-1]))
         self.out_dim = in_dim
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, drop_last: int = 0) -> torch.Tensor:
+        """(B, N, C) -> (B, N, out_dim); drop_last > 0 runs all but the last drop_last modules."""
         batch, count, channels = x.shape
-        return self.layers(x.reshape(batch * count, channels)).reshape(batch, count, self.out_dim)
+        flat = x.reshape(batch * count, channels)
+        for layer in self.layers[: len(self.layers) - drop_last]:
+            flat = layer(flat)
+        return flat.reshape(batch, count, -1)
+
+
+POOL_CHUNK = 16
+"""Clouds per matrix product in `max_pooled_linear`: 1024 x (16 * 256) products, one 2-D matmul each (a
+broadcast batched matmul copies the weight when it requires grad), written into one reused buffer. A batch
+of 128 took 83-102 ms (product + max) in one product, 44-50 ms in chunks of 16, 84-101 ms in chunks of 32
+(2 cores)."""
+
+
+class _MaxPooledLinear(torch.autograd.Function):
+    """max over points of hidden @ weight.T, and with `moments` also the mean and biased variance of
+    hidden @ weight.T over all points (from hidden's mean and covariance: weighted = W Sigma); the max's
+    gradient goes to the winning point of each channel only."""
+
+    @staticmethod
+    def forward(
+        ctx: torch.autograd.function.FunctionCtx, hidden: torch.Tensor, weight: torch.Tensor, moments: bool
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        batch, count, channels = hidden.shape
+        width = weight.shape[0]
+        values = torch.empty(width, batch, dtype=hidden.dtype, device=hidden.device)
+        winners = torch.empty(width, batch, dtype=torch.long, device=hidden.device)
+        product = torch.empty(width, min(batch, POOL_CHUNK) * count, dtype=hidden.dtype, device=hidden.device)
+        for first in range(0, batch, POOL_CHUNK):
+            part = hidden[first : first + POOL_CHUNK]
+            out = product[:, : len(part) * count]
+            torch.mm(weight, part.reshape(-1, channels).T, out=out)
+            values[:, first : first + len(part)], winners[:, first : first + len(part)] = out.view(
+                width, len(part), count
+            ).max(dim=-1)
+        mean = variance = input_mean = weighted = hidden.new_empty(0)
+        if moments:
+            flat = hidden.reshape(batch * count, channels)
+            input_mean = flat.mean(dim=0)
+            centred = flat - input_mean
+            weighted = weight @ (centred.T @ centred / len(flat))
+            mean, variance = weight @ input_mean, (weighted * weight).sum(dim=1)
+        ctx.save_for_backward(hidden, weight, winners.T.contiguous(), input_mean, weighted)
+        return values.T.contiguous(), mean, variance
+
+    @staticmethod
+    def backward(
+        ctx: torch.autograd.function.FunctionCtx,
+        grad: torch.Tensor,
+        grad_mean: torch.Tensor | None,
+        grad_variance: torch.Tensor | None,
+    ) -> tuple[torch.Tensor | None, torch.Tensor | None, None]:
+        hidden, weight, winners, input_mean, weighted = ctx.saved_tensors
+        batch, count, channels = hidden.shape
+        width, points = weight.shape[0], batch * count
+        flat = hidden.reshape(points, channels)
+        # rows[b, o]: the winning point of channel o in cloud b, as a row of the flattened (B * N, C) input
+        rows = winners + torch.arange(batch, device=hidden.device).unsqueeze(1) * count
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+            # (O, B * N) with one entry per cloud in each row: rows[:, o] ascend, so they are sorted columns
+            per_channel = torch.sparse_csr_tensor(
+                torch.arange(0, width * batch + 1, batch, device=hidden.device),
+                rows.T.reshape(-1),
+                grad.T.reshape(-1),
+                (width, points),
+                check_invariants=False,
+            )
+            grad_weight = per_channel @ flat
+            flat_rows = rows.reshape(-1)
+            order = torch.argsort(flat_rows, stable=True)
+            row_starts = torch.zeros(points + 1, dtype=torch.long, device=hidden.device)
+            row_starts[1:] = torch.bincount(flat_rows, minlength=points).cumsum(0)
+            per_point = torch.sparse_csr_tensor(
+                row_starts,
+                torch.arange(width, device=hidden.device).repeat(batch)[order],
+                grad.reshape(-1)[order],
+                (points, width),
+                check_invariants=False,
+            )
+            grad_hidden = per_point @ weight
+        if input_mean.numel():
+            # mean_o = w_o . mu and var_o = w_o^T Sigma w_o: d/dW = g_mean mu^T + 2 g_var (W Sigma), and
+            # d/dh_m = W^T g_mean / M + (2 / M) W^T diag(g_var) W (h_m - mu)
+            grad_mean = torch.zeros(width, dtype=hidden.dtype) if grad_mean is None else grad_mean
+            grad_variance = torch.zeros(width, dtype=hidden.dtype) if grad_variance is None else grad_variance
+            grad_weight += torch.outer(grad_mean, input_mean) + 2.0 * grad_variance.unsqueeze(1) * weighted
+            spread = weight.T @ (grad_variance.unsqueeze(1) * weight) * (2.0 / points)
+            grad_hidden.addmm_(flat, spread)
+            grad_hidden += (weight.T @ grad_mean) / points - input_mean @ spread
+        return grad_hidden.reshape(batch, count, channels), grad_weight, None
+
+
+def max_pooled_linear(hidden: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """(B, N, C) points, (O, C) weight -> (B, O): the max over points of a bias-free Linear's output."""
+    return _MaxPooledLinear.apply(hidden, weight, False)[0]
+
+
+def max_pooled_linear_norm(hidden: torch.Tensor, linear: nn.Linear, norm: nn.BatchNorm1d) -> torch.Tensor:
+    """(B, N, C) -> (B, O): max over points of norm(linear(hidden)), as BatchNorm1d computes it in train
+    mode (batch statistics over all points; running statistics updated the same way) or in eval mode.
+
+    A BatchNorm is a per-channel affine map with the sign of its weight, so the max of its output is the
+    norm of the max of sign * linear(hidden)."""
+    sign = torch.where(norm.weight < 0, -1.0, 1.0).detach()
+    maxima, signed_mean, variance = _MaxPooledLinear.apply(hidden, linear.weight * sign.unsqueeze(1), norm.training)
+    if norm.training:
+        with torch.no_grad():
+            norm.num_batches_tracked.add_(1)
+            factor = 1.0 / float(norm.num_batches_tracked) if norm.momentum is None else norm.momentum
+            points = hidden.shape[0] * hidden.shape[1]
+            norm.running_mean.lerp_(sign * signed_mean, factor)
+            norm.running_var.lerp_(variance * points / max(points - 1, 1), factor)
+    else:
+        signed_mean, variance = sign * norm.running_mean, norm.running_var
+    return norm.weight.abs() * torch.rsqrt(variance + norm.eps) * (maxima - signed_mean) + norm.bias
 
 
 class PointNet(nn.Module):
@@ -57,7 +179,15 @@ class PointNet(nn.Module):
         self.embed_dim = embed_dim
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        return self.global_mlp(torch.relu(self.point_mlp(points).max(dim=1).values))
+        return self.global_mlp(torch.relu(self.pooled_features(points)))
+
+    def pooled_features(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, N, 6) -> (B, 1024): the point MLP's output max-pooled over the points (before its ReLU),
+        through `max_pooled_linear_norm` (or `max_pooled_linear` once the BatchNorm is folded)."""
+        last = self.point_mlp.layers[-1]
+        if isinstance(last, nn.BatchNorm1d):
+            return max_pooled_linear_norm(self.point_mlp(points, drop_last=2), self.point_mlp.layers[-2], last)
+        return max_pooled_linear(self.point_mlp(points, drop_last=1), last.weight) + last.bias
 
 
 def knn_indices(features: torch.Tensor, k: int) -> torch.Tensor:

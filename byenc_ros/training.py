@@ -25,6 +25,7 @@ from matplotlib.figure import Figure
 from torch import nn
 from tqdm import tqdm
 
+from byenc_ros.allocator import reuse_freed_memory
 from byenc_ros.checkpoint import CHECKPOINT_NAME, EncoderCheckpoint, resolve_device
 from byenc_ros.encoders import ProjectionHead, build_encoder
 from byenc_ros.preprocess import augment, preprocess_batch
@@ -268,8 +269,10 @@ def train_encoder(
     points_list: Sequence[np.ndarray], labels: np.ndarray, config: TrainConfig, out_dir: str | Path
 ) -> TrainResult:
     """Train an encoder on one scene's observations; writes encoder.pt (best validation loss),
-    train_log.csv (iteration, train_loss, val_loss, elapsed_s) and loss_curve.png to out_dir."""
+    train_log.csv (iteration, train_loss, val_loss, elapsed_s) and loss_curve.png to out_dir.
+    Switches the process to `reuse_freed_memory`."""
     start = time.perf_counter()
+    reuse_freed_memory()
     labels = np.asarray(labels, dtype=np.int64)
     if len(points_list) != len(labels):
         raise ValueError(f"{len(points_list)} point clouds but {len(labels)} labels")

@@ -1,9 +1,11 @@
 #!/usr/bin/env python3
-"""Encoder inference speed: ms per observation including preprocessing, batch 1 and 32.
+"""Encoder inference speed: ms per observation of the whole encoder path, batch 1 and 32, beside its floor.
 
 Inputs are synthetic partial views of 2000-8000 points (what a 640x480 instance mask gives) run
-through `EmbeddingModel.embed` (voxel 1 cm + farthest point sampling, then an eval-mode forward).
-The paper reports 11.3 ms/sample at batch 32 on a desktop GPU. Example:
+through `EmbeddingModel.embed` (voxel 1 cm + farthest point sampling, then an eval-mode forward) and a
+k = 10 query of a 3000-entry memory bank. The floor is the network's matmul FLOPs at the float32 matmul
+rate measured in the same run (`compute_floor`). The paper reports 11.3 ms/sample at batch 32 on a
+desktop GPU. Example:
 
     .venv/bin/python scripts/benchmark_encoder.py --num-points 256 1024
 """
@@ -22,8 +24,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # synthetic_shapes
 
+from compute_floor import forward_mflop, matmul_gflops  # noqa: E402
 from synthetic_shapes import make_scene  # noqa: E402
 
+from byenc_ros.bank import MemoryBank  # noqa: E402
 from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
 from byenc_ros.encoders import build_encoder  # noqa: E402
 from byenc_ros.preprocess import preprocess_batch  # noqa: E402
@@ -60,19 +64,31 @@ def main(argv: list[str] | None = None) -> int:
         f"{len(clouds)} clouds of {min(sizes)}-{max(sizes)} points (mean {np.mean(sizes):.0f}); "
         f"device {args.device}, {args.threads} threads, load {os.getloadavg()[0]:.2f}"
     )
-    print(f"{'arch':<9} {'points':>6} {'batch':>5} {'preprocess':>11} {'forward':>9} {'total ms/sample':>16}")
+    gflops = matmul_gflops()
+    print(f"float32 2048x2048 matmul: {gflops:.0f} GFLOP/s")
+    rng = np.random.default_rng(0)
+    bank = MemoryBank(rng.normal(size=(3000, 128)).astype(np.float32), rng.integers(0, 30, 3000), {})
+    print(
+        f"{'arch':<9} {'points':>6} {'batch':>5} {'preprocess':>11} {'network':>8} {'query':>6} "
+        f"{'total ms/sample':>16} {'floor':>6} {'x floor':>8}"
+    )
     for arch in args.archs:
         for num_points in args.num_points:
             model = EmbeddingModel(build_encoder(arch), num_points, 0.01, True, args.device)
+            floor = forward_mflop(arch, num_points) / gflops
             for batch in args.batches:
                 total = time_per_sample(
+                    lambda c, b=batch, f=model.embed: bank.query(f(c, batch_size=b)), clouds, batch, args.repeats
+                )
+                embedded = time_per_sample(
                     lambda c, b=batch, f=model.embed: f(c, batch_size=b), clouds, batch, args.repeats
                 )
                 prep = time_per_sample(
                     lambda c, n=num_points: preprocess_batch(c, n), clouds, batch, args.repeats
                 )
                 print(
-                    f"{arch:<9} {num_points:>6} {batch:>5} {prep:>11.2f} {total - prep:>9.2f} {total:>16.2f}"
+                    f"{arch:<9} {num_points:>6} {batch:>5} {prep:>11.2f} {embedded - prep:>8.2f} "
+                    f"{total - embedded:>6.2f} {total:>16.2f} {floor:>6.2f} {total / floor:>8.1f}"
                 )
     print(f"load after: {os.getloadavg()[0]:.2f}")
     return 0

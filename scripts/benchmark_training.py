@@ -11,6 +11,8 @@ and association success (Hungarian on the per-object vote shares, as BYE does). 
     .venv/bin/python scripts/benchmark_training.py --scene /tmp/scene7 --set temperature=0.2
 
 `--profile` also prints where the training time goes: the torch operators by self CPU time.
+The floor printed beside the training time is forward + backward (3x the forward's matmul FLOPs) of every
+iteration's 2 x batch_size clouds at the float32 matmul rate measured just before training (`compute_floor`).
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 import yaml
 from scipy.optimize import linear_sum_assignment
 from torch.profiler import ProfilerActivity, profile
@@ -32,6 +35,7 @@ from torch.profiler import ProfilerActivity, profile
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # synthetic_shapes
 
+from compute_floor import forward_mflop, matmul_gflops  # noqa: E402
 from synthetic_shapes import make_scene, views_of  # noqa: E402
 
 from byenc_ros.bag_io import TrialReader  # noqa: E402
@@ -126,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
         simulated_scene(args.scene) if args.scene else synthetic_scene(args)
     )
     scene_s = time.perf_counter() - started
+    threads = config.num_threads or len(os.sched_getaffinity(0))
+    torch.set_num_threads(threads)
+    gflops = matmul_gflops()
     load_before = os.getloadavg()[0]
     profiler = profile(activities=[ProfilerActivity.CPU]) if args.profile else contextlib.nullcontext()
     with tempfile.TemporaryDirectory() as scratch, profiler:
@@ -134,6 +141,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.profile:
         print(profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
     model.l2_normalize = False
+    floor_s = 3 * forward_mflop(config.arch, config.num_points) * 1e6 * 2 * config.batch_size * result.iterations
+    floor_s /= gflops * 1e9
     started = time.perf_counter()
     bank = model.embed(points)
     bank_s = time.perf_counter() - started
@@ -153,10 +162,11 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"scene={args.scene or f'synthetic seed {args.seed}'} ({scene_s:.0f} s) reference_obs={len(points)} "
         f"ids={len(np.unique(labels))} new_obs={len(queries)} overrides={values}\n"
-        f"train_s={result.elapsed_s:.1f} (preprocess {result.preprocess_s:.1f}) "
+        f"train_s={result.elapsed_s:.1f} (preprocess {result.preprocess_s:.1f}) floor_s={floor_s:.1f} "
+        f"x_floor={result.elapsed_s / floor_s:.2f} matmul={gflops:.0f}GFLOP/s "
         f"iterations={result.iterations} "
         f"best_it={result.best_iteration} best_val={result.best_val_loss:.4f} bank_embed_s={bank_s:.1f} "
-        f"threads={config.num_threads or len(os.sched_getaffinity(0))} "
+        f"threads={threads} "
         f"load1={load_before:.2f}->{os.getloadavg()[0]:.2f}\n" + "  ".join(scores),
         flush=True,
     )

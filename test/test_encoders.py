@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 from pathlib import Path
 
@@ -116,6 +117,43 @@ def test_dgcnn_shapes_with_k10_and_permutation_invariance():
     assert out.shape == (2, 128)
     torch.testing.assert_close(model(points[:, torch.randperm(100)]), out, atol=1e-5, rtol=1e-5)
     assert build_encoder("dgcnn", width=32, k=5)(points).shape == (2, 128)
+
+
+def plain_pooled_features(model: PointNet, points: torch.Tensor) -> torch.Tensor:
+    """PointNet's pooled features as written in the paper: every layer on every point, then the max."""
+    batch, count, _ = points.shape
+    return model.point_mlp.layers(points.reshape(batch * count, -1)).reshape(batch, count, -1).max(dim=1).values
+
+
+@pytest.mark.parametrize("momentum", [0.1, None])
+def test_pointnet_pooling_equals_linear_batchnorm_max_in_train_and_eval_mode(momentum: float | None):
+    """The fused widest layer gives the same features, parameter gradients and running statistics as
+    Linear -> BatchNorm1d (batch statistics) -> max, including channels whose BatchNorm scale is negative."""
+    torch.manual_seed(3)
+    fused = PointNet()
+    with torch.no_grad():
+        for norm in fused.modules():
+            if isinstance(norm, torch.nn.BatchNorm1d):
+                norm.weight.uniform_(-1.5, 1.5)  # about half the scales negative: the max becomes a min
+                norm.bias.uniform_(-0.5, 0.5)
+                norm.momentum = momentum
+    plain = copy.deepcopy(fused)
+    points = torch.randn(20, 96, 6) * 0.3 + 0.1  # 20 clouds: two chunks of POOL_CHUNK
+    for step in range(2):
+        got, expected = fused.pooled_features(points), plain_pooled_features(plain, points)
+        torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
+        weights = torch.randn_like(got)
+        (got * weights).sum().backward()
+        (expected * weights).sum().backward()
+        for (name, a), b in zip(fused.point_mlp.named_parameters(), plain.point_mlp.parameters(), strict=True):
+            torch.testing.assert_close(a.grad, b.grad, rtol=1e-3, atol=1e-3, msg=f"gradient of {name}, step {step}")
+        for a, b in zip(fused.point_mlp.buffers(), plain.point_mlp.buffers(), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    fused.eval()
+    plain.eval()
+    with torch.inference_mode():
+        got, expected = fused.pooled_features(points), plain_pooled_features(plain, points)
+    torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("arch", ["pointnet", "dgcnn"])
