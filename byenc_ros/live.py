@@ -1,11 +1,14 @@
-"""Pure helpers of the live nodes (no rclpy): warnings throttled per problem kind, frame checks, and the count
-of the frames an input stream showed."""
+"""Pure helpers of the live nodes (no rclpy): warnings throttled per problem kind, frame checks, the count
+of the frames an input stream showed, and a worker thread for the newest of a stream of inputs."""
 
 from __future__ import annotations
 
 import bisect
 import re
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -95,3 +98,55 @@ class FrameLedger:
             period = float(np.percentile(steps, self.PERIOD_PERCENTILE))
             missing = int(np.maximum(np.rint(steps / period) - 1, 0).sum())
         return FrameCounts(len(self._stamps), self.mapped, missing)
+
+
+Item = TypeVar("Item")
+
+
+class LatestOnlyWorker(Generic[Item]):
+    """Runs `work(item)` on a thread of its own, one item at a time; an item submitted while an earlier one still
+    waits replaces it (only the newest instance map matters). An exception of `work` goes to `on_error`, and the
+    worker goes on with the next item."""
+
+    def __init__(self, work: Callable[[Item], None], on_error: Callable[[Exception], None], name: str) -> None:
+        self._work, self._on_error = work, on_error
+        self._pending: list[Item] = []  # at most one
+        self._busy = False
+        self._closed = False
+        self._condition = threading.Condition()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, item: Item) -> None:
+        with self._condition:
+            self._pending[:] = [item]
+            self._condition.notify_all()
+
+    def wait_idle(self, timeout_s: float) -> bool:
+        """Block until nothing waits or runs (True), or timeout_s passed (False)."""
+        with self._condition:
+            return self._condition.wait_for(lambda: not self._pending and not self._busy, timeout_s)
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Stop after the item that runs now (a waiting one is dropped)."""
+        with self._condition:
+            self._closed = True
+            self._pending.clear()
+            self._condition.notify_all()
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while True:
+            with self._condition:
+                self._condition.wait_for(lambda: self._pending or self._closed)
+                if self._closed:
+                    return
+                item, self._busy = self._pending.pop(), True
+            try:
+                self._work(item)
+            except Exception as error:  # noqa: BLE001 - reported; the next item still runs
+                self._on_error(error)
+            finally:
+                with self._condition:
+                    self._busy = False
+                    self._condition.notify_all()

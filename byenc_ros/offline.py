@@ -29,7 +29,7 @@ from byenc_ros.open_world import (
 )
 from byenc_ros.scene_model import SceneModel
 from byenc_ros.visibility import PlaceChecker, place_config
-from byenc_ros.wire import associations_payload
+from byenc_ros.wire import associations_payload, observations_as_sent
 
 
 @dataclass
@@ -47,16 +47,17 @@ class TrialAssociation:
 def associate_trial(
     model: SceneModel, frames: Iterable[Frame], k: int = DEFAULT_K, map_config: MapConfig = MapConfig()
 ) -> TrialAssociation:
-    """Vote every observation of the new trial, frame by frame, and check the reference objects' old places."""
+    """Vote every observation of the new trial, frame by frame (the points as the live encoder gets them,
+    wire.observations_as_sent), and check the reference objects' old places."""
     result = TrialAssociation(AssociationState(model.bank.reference_ids),
                               InstanceMap(replace(map_config, keep_observations=False)),
                               PlaceChecker(model.reference_clouds, place_config(map_config)))
     for frame in frames:
         result.places.update(frame)
-        observations = result.instance_map.integrate(frame)
-        neighbour_ids, distances = model.neighbours([o.points for o in observations], k)
-        for observation, ids, dists in zip(observations, neighbour_ids, distances, strict=True):
-            result.state.add_votes(observation.instance_id, ids, dists)
+        new_ids, points = observations_as_sent(result.instance_map.integrate(frame), frame.T_world_cam)
+        neighbour_ids, distances = model.neighbours(points, k)
+        for new_id, ids, dists in zip(new_ids, neighbour_ids, distances, strict=True):
+            result.state.add_votes(new_id, ids, dists)
         result.frames += 1
         result.last_stamp_ns = frame.stamp_ns
     if result.instance_map.tracker is not None:  # per-frame ids: merged instances, and ghosts that are no objects

@@ -27,7 +27,8 @@ def preprocess_points(points: np.ndarray, num_points: int = 1024, voxel_size: fl
     pts = np.asarray(points, dtype=np.float32)
     if pts.ndim != 2 or pts.shape[1] != 6:
         raise ValueError(f"expected an (N, 6) XYZ+RGB array, got shape {pts.shape}")
-    pts = pts[np.isfinite(pts).all(axis=1)]
+    if not np.isfinite(pts).all():  # the whole-array test first: the per-row one took 0.16 ms of ~0.9
+        pts = pts[np.isfinite(pts).all(axis=1)]
     if len(pts) == 0:
         raise ValueError("point cloud has no finite points")
     if len(pts) > num_points:
@@ -36,7 +37,10 @@ def preprocess_points(points: np.ndarray, num_points: int = 1024, voxel_size: fl
         cloud = cloud.voxel_down_sample(voxel_size)
         if len(cloud.points) > num_points:
             cloud = cloud.farthest_point_down_sample(num_points)
-        pts = np.hstack([np.asarray(cloud.points), np.asarray(cloud.colors)]).astype(np.float32)
+        pts = np.empty((len(cloud.points), 6), dtype=np.float32)
+        pts[:, :3], pts[:, 3:] = cloud.points, cloud.colors
+    else:
+        pts = pts.copy()  # centred below: never the caller's array
     pts[:, :3] -= pts[:, :3].mean(axis=0)
     if len(pts) < num_points:
         pts = pts[np.arange(num_points) % len(pts)]

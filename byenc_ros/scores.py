@@ -59,9 +59,12 @@ def _checked_cloud(instance_id: int, points: np.ndarray, min_points: int) -> np.
 
 def _smoothed_histogram(hist: np.ndarray) -> np.ndarray:
     """[1, 2, 1] / 4 blur along every axis (soft binning), normalised to sum 1."""
-    kernel = np.array([0.25, 0.5, 0.25])
     for axis in range(hist.ndim):
-        hist = np.apply_along_axis(lambda row: np.convolve(row, kernel, mode="same"), axis, hist)
+        row = np.moveaxis(hist, axis, -1)
+        blurred = 0.5 * row
+        blurred[..., 1:] += 0.25 * row[..., :-1]
+        blurred[..., :-1] += 0.25 * row[..., 1:]
+        hist = np.moveaxis(blurred, -1, axis)
     total = hist.sum()
     return (hist / total).ravel() if total > 0 else np.full(hist.size, 1.0 / hist.size)
 
@@ -120,6 +123,7 @@ class AppearanceScores:
         self.weights = weights
         self.max_points = max_points
         self.shape_pairs = shape_pairs
+        self._reference: tuple[list[tuple[int, np.ndarray]], dict[int, AppearanceDescriptor]] | None = None
 
     @staticmethod
     def illuminant(clouds: Mapping[int, np.ndarray]) -> np.ndarray:
@@ -164,6 +168,18 @@ class AppearanceScores:
         illuminant = self.illuminant(checked)
         return {i: self.describe(cloud, illuminant) for i, cloud in checked.items()}
 
+    def _described_reference(self, clouds: Mapping[int, np.ndarray]) -> dict[int, AppearanceDescriptor]:
+        """describe_trial of the reference clouds, kept while the same (unmodified) arrays come again: the live
+        association scores every instance map against the one reference trial (half of 60 ms per map)."""
+        key = [(int(i), cloud) for i, cloud in clouds.items()]
+        if self._reference is not None and len(self._reference[0]) == len(key) and all(
+            i == j and a is b for (i, a), (j, b) in zip(key, self._reference[0], strict=True)
+        ):
+            return self._reference[1]
+        described = self.describe_trial(clouds)
+        self._reference = (key, described)
+        return described
+
     def similarity(
         self, new: Mapping[int, AppearanceDescriptor], reference: Mapping[int, AppearanceDescriptor]
     ) -> np.ndarray:
@@ -191,7 +207,7 @@ class AppearanceScores:
         reference_instances: Mapping[int, np.ndarray],
     ) -> ScoreMatrix:
         new = self.describe_trial(new_instances)
-        reference = self.describe_trial(reference_instances)
+        reference = self._described_reference(reference_instances)
         new_ids, reference_ids = sorted(new), sorted(reference)
         similarity = self.similarity({i: new[i] for i in new_ids}, {i: reference[i] for i in reference_ids})
         return ScoreMatrix(

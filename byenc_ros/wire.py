@@ -56,12 +56,15 @@ INSTANCE_MERGES_SCHEMA = "byenc_ros/instance_merges/1"
 FRAME_COUNTS_SCHEMA = "byenc_ros/frame_counts/1"
 
 
+def rgb_bytes(rgb: np.ndarray) -> np.ndarray:
+    """(N, 3) uint8 or [0, 1] float RGB -> (N, 3) uint8, as a PointCloud2's packed rgb carries it."""
+    colour = np.asarray(rgb)
+    return colour if colour.dtype == np.uint8 else np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8)
+
+
 def pack_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.ndarray) -> np.ndarray:
     """(N,3) xyz, (N,3) uint8 or [0,1] float rgb, (N,) ids -> flat uint8 PointCloud2 data (CLOUD_FIELDS)."""
-    colour = np.asarray(rgb)
-    if colour.dtype != np.uint8:
-        colour = np.clip(np.rint(colour * 255.0), 0, 255).astype(np.uint8)
-    colour = colour.astype(np.uint32)
+    colour = rgb_bytes(rgb).astype(np.uint32)
     points = np.empty(len(xyz), dtype=CLOUD_DTYPE)
     points["x"], points["y"], points["z"] = (np.asarray(xyz, dtype=np.float32)[:, i] for i in range(3))
     points["rgb"] = ((colour[:, 0] << 16) | (colour[:, 1] << 8) | colour[:, 2]).view(np.float32)
@@ -106,6 +109,15 @@ def observations_from_cloud(xyz: np.ndarray, rgb: np.ndarray, instance_ids: np.n
         new_ids.append(int(instance_id))
         points.append(np.hstack([centred.astype(np.float32), colour]))
     return new_ids, points
+
+
+def observations_as_sent(observations: Sequence[Observation], T_world_cam: np.ndarray
+                         ) -> tuple[list[int], list[np.ndarray]]:
+    """A frame's observations as the encoder gets them from byenc/observations (camera-frame float32 XYZ,
+    8-bit colour, re-centred, sorted by id): offline, the same points are embedded as live (to the bit, not
+    only to float32 rounding of the camera-frame offset: a near-tie in the kNN flipped one vote otherwise)."""
+    xyz, rgb, instance_ids = observation_cloud(observations, T_world_cam)
+    return observations_from_cloud(xyz, rgb_bytes(rgb), instance_ids.astype(np.int64))
 
 
 def instances_cloud(clouds: Mapping[int, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -19,11 +19,14 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # synthetic_shapes
 
+import byenc_ros  # noqa: E402, F401  (before torch loads: the package's OMP_WAIT_POLICY)
+
+# isort: split
+import torch  # noqa: E402
 from compute_floor import forward_mflop, matmul_gflops  # noqa: E402
 from synthetic_shapes import make_scene  # noqa: E402
 

@@ -49,7 +49,7 @@ from byenc_ros.scene_training import train_scene_model  # noqa: E402
 from byenc_ros.sim.simulator import simulate  # noqa: E402
 from byenc_ros.training import TrainConfig  # noqa: E402
 
-MODES = {"pipeline": ["byenc_ros.nodes.pipeline"],
+MODES = {"pipeline": ["byenc_ros.nodes.pipeline"],  # which starts the three node processes
          "separate": ["byenc_ros.nodes.mapper_node", "byenc_ros.nodes.encoder_node",
                       "byenc_ros.nodes.association_node"]}
 IDLE_TIMEOUT_S = 3.0
@@ -127,7 +127,19 @@ def percentile(values: list[float], q: float) -> float:
     return float(np.percentile(values, q)) if values else float("nan")
 
 
-def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Path, rate: float) -> dict:
+def node_processes(processes: dict[str, subprocess.Popen]) -> dict[str, psutil.Process]:
+    """Each started process, or, for one that started node processes of its own (`pipeline`), those."""
+    handles = {}
+    for name, process in processes.items():
+        parent = psutil.Process(process.pid)
+        children = parent.children()
+        # a child is `python -m byenc_ros.nodes.<module> --ros-args ...`
+        handles.update({f"{name}/{c.cmdline()[2].rsplit('.', 1)[-1]}": c for c in children} if children
+                       else {name: parent})
+    return handles
+
+
+def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Path, rate: float, loops: int) -> dict:
     bag_stamps = [stamp_to_ns(m.decode().header.stamp) for m in iter_bag_messages(scene / "new", ["/camera/pose"])]
     parameters = ["--ros-args", "--params-file", str(REPO / "config" / "byenc.yaml"), "-p", f"model_dir:={model}",
                   "-p", "device:=cpu", "-p", f"idle_timeout_s:={IDLE_TIMEOUT_S}"]
@@ -143,20 +155,23 @@ def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Pat
                 raise RuntimeError(f"{mode}: nodes did not start; see {logs}")
             time.sleep(0.2)
         time.sleep(1.0)  # let the nodes finish start-up work before the clock starts
-        handles = {name: psutil.Process(p.pid) for name, p in processes.items()}
+        handles = node_processes(processes)
         cpu_before = {name: cpu_seconds(h) for name, h in handles.items()}
         started = time.monotonic()
-        play = subprocess.Popen([sys.executable, "-m", "byenc_ros.cli.play", "--bag", str(scene / "new"),
-                                 "--wait-subscribers", "30", "--linger", "0.5", "--rate", str(rate)], env=env,
-                                stdout=(logs / f"{mode}_play.log").open("w"), stderr=subprocess.STDOUT)
-        play_handle = psutil.Process(play.pid)
-        play_cpu = 0.0
         rss = {name: [h.memory_info().rss] for name, h in handles.items()}
-        while play.poll() is None:
-            play_cpu = cpu_seconds(play_handle)
-            for name, h in handles.items():
-                rss[name].append(h.memory_info().rss)
-            time.sleep(0.1)
+        loop_end_rss: list[dict[str, int]] = []
+        play_cpu = 0.0
+        for _ in range(loops):
+            play = subprocess.Popen([sys.executable, "-m", "byenc_ros.cli.play", "--bag", str(scene / "new"),
+                                     "--wait-subscribers", "30", "--linger", "0.5", "--rate", str(rate)], env=env,
+                                    stdout=(logs / f"{mode}_play.log").open("w"), stderr=subprocess.STDOUT)
+            play_handle, play_before = psutil.Process(play.pid), play_cpu
+            while play.poll() is None:
+                play_cpu = play_before + cpu_seconds(play_handle)
+                for name, h in handles.items():
+                    rss[name].append(h.memory_info().rss)
+                time.sleep(0.1)
+            loop_end_rss.append({name: h.memory_info().rss for name, h in handles.items()})
         played_s = time.monotonic() - started
         deadline = time.monotonic() + 120
         while not any(p["final"] for _, _, p in recorder.arrivals.updates):
@@ -174,7 +189,8 @@ def run_mode(mode: str, scene: Path, model: Path, env: dict[str, str], logs: Pat
         recorder.close()
     return {**summarise(recorder.arrivals, bag_stamps, cpu, play_cpu, played_s),
             "rss_mb": {name: (values[0] / 2**20, max(values) / 2**20, values[-1] / 2**20)
-                       for name, values in rss.items()}}
+                       for name, values in rss.items()},
+            "loop_end_rss_mb": {name: [r[name] / 2**20 for r in loop_end_rss] for name in handles}}
 
 
 def summarise(arrivals: Arrivals, bag_stamps: list[int], cpu: dict[str, float], play_cpu: float,
@@ -221,6 +237,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--train-iterations", type=int, default=50, help="training iterations of the model")
     parser.add_argument("--modes", nargs="+", choices=sorted(MODES), default=["pipeline", "separate"])
     parser.add_argument("--rate", type=float, default=1.0, help="replay speed (play --rate)")
+    parser.add_argument("--loops", type=int, default=1,
+                        help="replays of the trial back to back (the resident memory at each one's end is printed; "
+                             "the association counts a repeated frame once, so the latency figures are of the first)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/byenc_benchmark_live"),
                         help="cache of the simulated scene and the model, and the node logs")
     parser.add_argument("--domain", type=int, default=1 + os.getpid() % 100, help="ROS_DOMAIN_ID")
@@ -234,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     use_fastdds_profile()  # the recorder, like the nodes and play
     print(f"{args.frames} frames {args.width}x{args.height} at 10 Hz, replayed at {args.rate:g}x on "
           f"{psutil.cpu_count()} CPUs")
-    results = {mode: run_mode(mode, scene, model, env, args.work, args.rate) for mode in args.modes}
+    results = {mode: run_mode(mode, scene, model, env, args.work, args.rate, args.loops) for mode in args.modes}
     header = (f"{'mode':<9} {'processed':>10} {'realtime':>9} {'lat p50':>8} {'lat p95':>8} {'mapper':>13} "
               f"{'encoder':>13} {'assoc':>13}  cpu % of one core")
     print(header)
@@ -249,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
               f"frames whose publication the benchmark saw; frames_dropped {r['dropped']}")
         print(f"{mode}: resident memory MB (replay start / peak / end): " + ", ".join(
             f"{name} {first:.0f} / {peak:.0f} / {last:.0f}" for name, (first, peak, last) in r["rss_mb"].items()))
+        if args.loops > 1:
+            print(f"{mode}: resident memory MB at the end of each of the {args.loops} replays: " + "; ".join(
+                f"{name} " + " ".join(f"{v:.0f}" for v in values) for name, values in r["loop_end_rss_mb"].items()))
     print("stage columns: p50/p95 ms; latencies from the pose's publication; an update is sent at most at "
           "publish_rate_hz")
     return 0

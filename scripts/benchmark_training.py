@@ -21,22 +21,26 @@ import argparse
 import contextlib
 import json
 import os
+import resource
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-import torch
 import yaml
 from scipy.optimize import linear_sum_assignment
-from torch.profiler import ProfilerActivity, profile
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "test"))  # synthetic_shapes
 
+import byenc_ros  # noqa: E402, F401  (before torch loads: the package's OMP_WAIT_POLICY)
+
+# isort: split
+import torch  # noqa: E402
 from compute_floor import forward_mflop, matmul_gflops  # noqa: E402
 from synthetic_shapes import make_scene, views_of  # noqa: E402
+from torch.profiler import ProfilerActivity, profile  # noqa: E402
 
 from byenc_ros.bag_io import TrialReader  # noqa: E402
 from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
@@ -167,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
         f"iterations={result.iterations} "
         f"best_it={result.best_iteration} best_val={result.best_val_loss:.4f} bank_embed_s={bank_s:.1f} "
         f"threads={threads} "
-        f"load1={load_before:.2f}->{os.getloadavg()[0]:.2f}\n" + "  ".join(scores),
+        f"load1={load_before:.2f}->{os.getloadavg()[0]:.2f} "
+        f"peak_rss_mb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}\n" + "  ".join(scores),
         flush=True,
     )
     return 0

@@ -317,7 +317,7 @@ def test_nodes_on_three_hosts_and_play_on_a_fourth_give_the_offline_assignment(
         [(o["new_id"], o["votes"], o["observations"]) for o in offline["objects"]]
 
 
-@pytest.mark.parametrize("rate, input_depth", [(3.0, 10), (20.0, 1)], ids=["3x", "20x, input depth 1"])
+@pytest.mark.parametrize("rate, input_depth", [(3.0, 10), (100.0, 1)], ids=["3x", "100x, input depth 1"])
 def test_a_replay_faster_than_the_nodes_counts_every_frame_it_did_not_vote_on(
         colcon_install: Path, model: Path, scene: Path, tmp_path: Path, rate: float, input_depth: int):
     setup = Setup(f"{rate}x", ("mapper", "encoder", "association"), ("device:=cpu", f"input_qos_depth:={input_depth}"),
@@ -327,7 +327,7 @@ def test_a_replay_faster_than_the_nodes_counts_every_frame_it_did_not_vote_on(
     assert final["final"], live.logs
     if rate == 3.0:
         assert final["frames"] + final["frames_dropped"] == 50, live.logs
-    else:  # one message kept per input topic at 20x: frames are lost, and counted, but for any lost before the
+    else:  # one message kept per input topic at 100x: frames are lost, and counted, but for any lost before the
         # first frame that arrived (no stamp tells of them): the mapper's summary says which that was
         assert final["frames_dropped"] > 0, live.logs
         span = re.search(r"frames seen \(([0-9.]+)-([0-9.]+) s\)", live.logs)

@@ -4,6 +4,7 @@ and the parameter file that lists every node parameter."""
 from __future__ import annotations
 
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -20,7 +21,14 @@ from byenc_ros.conversions import (
     stamp_to_ns,
 )
 from byenc_ros.frame_assembly import frame_from_messages
-from byenc_ros.live import FrameCounts, FrameLedger, WarningThrottle, frame_problems, problem_kind
+from byenc_ros.live import (
+    FrameCounts,
+    FrameLedger,
+    LatestOnlyWorker,
+    WarningThrottle,
+    frame_problems,
+    problem_kind,
+)
 from byenc_ros.mapping import InstanceMap, MapConfig
 from byenc_ros.nodes import association_node, encoder_node, mapper_node
 from byenc_ros.resources import resource_path
@@ -185,3 +193,38 @@ def test_params_file_lists_every_node_parameter_with_its_default():
             assert values[parameter] == spec.default and type(values[parameter]) is type(spec.default), parameter
             assert spec.description
             assert spec.checked(values[parameter]) == spec.default  # within its range / choices
+
+
+def test_the_latest_only_worker_runs_the_newest_waiting_item_and_survives_an_error():
+    release, started = threading.Event(), threading.Event()
+    done: list[int] = []
+    errors: list[Exception] = []
+
+    def work(item: int) -> None:
+        if item == 1:
+            started.set()
+            release.wait(5.0)  # item 1 runs while 2, 3 and 4 are submitted
+        if item == 4:
+            raise RuntimeError("bad map")
+        done.append(item)
+
+    worker: LatestOnlyWorker[int] = LatestOnlyWorker(work, errors.append, "test")
+    try:
+        worker.submit(1)
+        assert started.wait(5.0)
+        for item in (2, 3):
+            worker.submit(item)
+        assert not worker.wait_idle(0.05)  # 1 still runs
+        release.set()
+        assert worker.wait_idle(5.0)
+        assert done == [1, 3]  # 2 was replaced by 3 while it waited
+        worker.submit(4)
+        assert worker.wait_idle(5.0)
+        worker.submit(5)
+        assert worker.wait_idle(5.0)
+        assert done == [1, 3, 5] and [str(e) for e in errors] == ["bad map"]
+    finally:
+        worker.close()
+    worker.submit(6)  # after close: never runs
+    assert not worker.wait_idle(0.2) and done == [1, 3, 5]
+

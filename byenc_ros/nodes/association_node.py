@@ -16,8 +16,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
@@ -29,7 +27,7 @@ from byenc_ros.bag_io import WORLD_FRAME
 from byenc_ros.bank import BankError
 from byenc_ros.conversions import ConversionError
 from byenc_ros.journal import VotesJournal, model_key
-from byenc_ros.live import FrameCounts
+from byenc_ros.live import FrameCounts, LatestOnlyWorker
 from byenc_ros.methods import (
     DEFAULT_METHOD,
     METHODS,
@@ -82,6 +80,8 @@ from byenc_ros.wire import (
     parse_votes,
     unpack_cloud,
 )
+
+FINAL_SCORING_WAIT_S = 10.0  # the final assignment waits this long at most for an instance map being scored
 
 PARAMETERS: ParameterTable = {
     "model_dir": ParameterSpec("", "trained scene model directory written by `trainer` (reference ids, centroids, "
@@ -182,11 +182,14 @@ class AssociationNode(Node):
         except OSError as error:
             self.get_logger().warning(f"votes journal {self.journal.path}: {error}; starting afresh")
         self.create_subscription(String, p.votes_topic, self._on_votes, latched_qos(p.qos_depth))
-        # Scoring a new instance map (A_other) takes 50-100 ms; in its own callback group (and executor thread)
-        # it does not hold up the votes. _lock guards what it hands over.
+        # Scoring a new instance map (A_other) takes 30-60 ms; on a thread of its own it does not hold up the votes
+        # (an executor thread per callback group did: rclpy's MultiThreadedExecutor spins while a group is busy,
+        # and frame -> tally latency reached 0.5-1.1 s at p95). _lock guards what it hands over.
         self._lock = threading.Lock()
-        self.create_subscription(PointCloud2, p.instance_map_topic, self._on_instances, latched_qos(),
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self._instances_worker: LatestOnlyWorker[PointCloud2] = LatestOnlyWorker(
+            self._score_instances, lambda error: self.get_logger().error(f"scoring an instance map failed: {error!r}"),
+            "instance_map")
+        self.create_subscription(PointCloud2, p.instance_map_topic, self._instances_worker.submit, latched_qos())
         self.create_subscription(String, p.place_checks_topic, self._on_place_checks, latched_qos())
         self.instance_merges: tuple[dict[int, int], set[int]] | None = None  # from a per_frame mapper
         self.create_subscription(String, p.instance_merges_topic, self._on_instance_merges, latched_qos())
@@ -280,7 +283,8 @@ class AssociationNode(Node):
         self._changed = True
         self._final = False
 
-    def _on_instances(self, message: PointCloud2) -> None:
+    def _score_instances(self, message: PointCloud2) -> None:
+        """The new trial's instance clouds, centroids and A_other (on the instance map worker's thread)."""
         try:
             clouds = clouds_from_instances(*unpack_cloud(message))
         except ConversionError as error:
@@ -334,7 +338,10 @@ class AssociationNode(Node):
 
     def publish(self, final: bool) -> dict:
         """Publish the current assignment (and markers); returns the payload. The final one also says what
-        moved (registering each matched pair) and which unmatched reference objects were removed."""
+        moved (registering each matched pair) and which unmatched reference objects were removed; it waits for an
+        instance map still being scored."""
+        if final and not self._instances_worker.wait_idle(FINAL_SCORING_WAIT_S):
+            self.get_logger().warning("the last instance map is still being scored: final assignment without it")
         with self._lock:
             state = self.state if self.instance_merges is None else self.state.tracked(*self.instance_merges)
             novel = novel_ids(state, self.novelty)
@@ -360,9 +367,13 @@ class AssociationNode(Node):
         return payload
 
 
+    def destroy_node(self) -> None:
+        self._instances_worker.close()
+        super().destroy_node()
+
+
 def main(args: list[str] | None = None) -> int:
-    # two threads: votes and timer in one, scoring a new instance map in the other
-    return spin_nodes([AssociationNode], args, lambda: MultiThreadedExecutor(num_threads=2))
+    return spin_nodes([AssociationNode], args)
 
 
 if __name__ == "__main__":

@@ -148,6 +148,7 @@ class ProblemLog:
 # trial now and then did not stop on Ctrl-C: its main thread stayed in rcl_wait and rclpy's signal thread never
 # woke it (3 of 6 full test runs). Waking up lets a pending KeyboardInterrupt or a shut-down context end the loop.
 WAKE_PERIOD_S = 0.25
+SHUTDOWN_WAIT_S = 5.0  # for callbacks still running when the loop ends
 
 
 def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
@@ -156,6 +157,7 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
     use_fastdds_profile()
     rclpy.init(args=args)
     nodes: list[Node] = []
+    executor: Executor | None = None
     try:
         for factory in factories:
             nodes.append(factory())
@@ -170,6 +172,10 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         rclpy.logging.get_logger("byenc_ros").fatal(str(error))
         return 1
     finally:
+        if executor is not None:
+            # drops the executor's suspended wait (its ExitStack holds the nodes' handles "in use"): without it, a
+            # node stopped while callbacks were ready spun at 90 % CPU in destroy_node, never returning
+            executor.shutdown(timeout_sec=SHUTDOWN_WAIT_S)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()
