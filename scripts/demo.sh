@@ -23,8 +23,8 @@ $PY -m byenc_ros.cli.evaluate --model "$OUT/model" --bag "$OUT/scene/new" --gt "
   | tee "$OUT/eval/evaluate.txt"
 
 echo "== 4/4 live: mapper, encoder, association nodes + play the new trial at 1x + listen on byenc/associations"
-# Separate processes, as `ros2 run byenc_ros <node>` starts them: the one-process `pipeline` falls
-# behind 1x on this scene (see README, Live nodes).
+# Separate processes, as `ros2 run byenc_ros <node>` starts them (`pipeline` starts the same three processes;
+# started one by one here for a log file per node).
 nodes=()
 for node in encoder_node association_node mapper_node; do
   $PY -m byenc_ros.nodes.$node --ros-args --params-file config/byenc.yaml -p model_dir:="$OUT/model" \

@@ -366,7 +366,6 @@ class AssociationNode(Node):
         self._published_s = time.monotonic()
         return payload
 
-
     def destroy_node(self) -> None:
         self._instances_worker.close()
         super().destroy_node()
