@@ -123,8 +123,8 @@ class _MaxPooledLinear(torch.autograd.Function):
         if input_mean.numel():
             # mean_o = w_o . mu and var_o = w_o^T Sigma w_o: d/dW = g_mean mu^T + 2 g_var (W Sigma), and
             # d/dh_m = W^T g_mean / M + (2 / M) W^T diag(g_var) W (h_m - mu)
-            grad_mean = torch.zeros(width, dtype=hidden.dtype) if grad_mean is None else grad_mean
-            grad_variance = torch.zeros(width, dtype=hidden.dtype) if grad_variance is None else grad_variance
+            grad_mean = weight.new_zeros(width) if grad_mean is None else grad_mean
+            grad_variance = weight.new_zeros(width) if grad_variance is None else grad_variance
             grad_weight += torch.outer(grad_mean, input_mean) + 2.0 * grad_variance.unsqueeze(1) * weighted
             spread = weight.T @ (grad_variance.unsqueeze(1) * weight) * (2.0 / points)
             grad_hidden.addmm_(flat, spread)

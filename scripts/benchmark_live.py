@@ -239,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate", type=float, default=1.0, help="replay speed (play --rate)")
     parser.add_argument("--loops", type=int, default=1,
                         help="replays of the trial back to back (the resident memory at each one's end is printed; "
-                             "the association counts a repeated frame once, so the latency figures are of the first)")
+                             "the mapper takes the repeated stamps for frames it has seen, so only the first is "
+                             "processed: for memory under load see benchmark_encoder_memory.py)")
     parser.add_argument("--work", type=Path, default=Path("/tmp/byenc_benchmark_live"),
                         help="cache of the simulated scene and the model, and the node logs")
     parser.add_argument("--domain", type=int, default=1 + os.getpid() % 100, help="ROS_DOMAIN_ID")

@@ -12,7 +12,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter as RclpyParameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -151,17 +151,16 @@ WAKE_PERIOD_S = 0.25
 SHUTDOWN_WAIT_S = 5.0  # for callbacks still running when the loop ends
 
 
-def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None,
-               executor_factory: Callable[[], Executor] = SingleThreadedExecutor) -> int:
+def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None) -> int:
     """Create the nodes, spin until Ctrl-C or shutdown, clean up; 1 when a node cannot start."""
     use_fastdds_profile()
     rclpy.init(args=args)
     nodes: list[Node] = []
-    executor: Executor | None = None
+    executor: SingleThreadedExecutor | None = None
     try:
         for factory in factories:
             nodes.append(factory())
-        executor = executor_factory()
+        executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
         while executor.context.ok():  # not executor.spin(): see WAKE_PERIOD_S

@@ -36,7 +36,7 @@ def _exit_with_parent() -> None:
 
 def run_nodes(modules: Sequence[str], arguments: Sequence[str]) -> int:
     """Start `python -m module *arguments` for each module, wait until all have ended; the exit status of the
-    first to end on its own (0 when all ended after a forwarded signal)."""
+    first to end on its own, or after a forwarded signal the first non-zero one (0 when all stopped cleanly)."""
     nodes = [subprocess.Popen([sys.executable, "-m", module, *arguments], process_group=0,
                               preexec_fn=_exit_with_parent) for module in modules]
     stopping = False
