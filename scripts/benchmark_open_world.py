@@ -41,6 +41,15 @@ def run(*command: str) -> None:
     subprocess.run([sys.executable, "-m", *command], cwd=REPO, check=True)
 
 
+def prepare_scene(scene: Path, seed: int, simulate_args: list[str]) -> None:
+    """Simulate the scene and train its default model, unless a previous run left them in `scene`."""
+    if not (scene / "gt.json").exists():
+        run("byenc_ros.cli.simulate", "--out", str(scene), "--seed", str(seed), *simulate_args, "--no-progress")
+    if not (scene / "model" / "bank.npz").exists():
+        run("byenc_ros.cli.trainer", "--bag", str(scene / "reference"), "--out", str(scene / "model"),
+            "--no-progress")
+
+
 def evaluate_scene(scene: Path) -> tuple[list[SuccessReport], list[OpenWorldReport], float]:
     """Success (open and closed world) and open-world reports of one scene's model; seconds of evaluation."""
     started = time.perf_counter()
@@ -75,13 +84,8 @@ def main() -> int:
     for kind, seeds, changes in (("open", args.open_seeds, "3"), ("closed", args.closed_seeds, "0")):
         for seed in seeds:
             scene = args.out / f"{kind}_{seed}"
-            if not (scene / "gt.json").exists():
-                run("byenc_ros.cli.simulate", "--out", str(scene), "--seed", str(seed), "--frames", str(args.frames),
-                    "--width", str(args.width), "--height", str(args.height), "--add", changes, "--remove", changes,
-                    "--no-progress")
-            if not (scene / "model" / "bank.npz").exists():
-                run("byenc_ros.cli.trainer", "--bag", str(scene / "reference"), "--out", str(scene / "model"),
-                    "--no-progress")
+            prepare_scene(scene, seed, ["--frames", str(args.frames), "--width", str(args.width),
+                                        "--height", str(args.height), "--add", changes, "--remove", changes])
             successes, open_world, seconds = evaluate_scene(scene)
             print(f"\n== {kind} scene {seed} (evaluated in {seconds:.0f} s)")
             print(success_table(successes).split("\n")[0])

@@ -35,11 +35,12 @@ from byenc_ros.sim.simulator import (
     Segmenter,
     SimConfig,
     body_motion,
+    draw_lighting,
     simulate,
 )
 
 SMALL = {"frames": 16, "width": 200, "height": 150, "num_objects": 12}
-GT_TAGS = {"near_duplicate", "thin", "occluded"}
+GT_TAGS = {"near_duplicate", "near_duplicate_part", "near_duplicate_scale", "thin", "occluded"}
 
 
 def world_points(frame) -> tuple[np.ndarray, np.ndarray]:
@@ -227,26 +228,35 @@ def test_palette_colours() -> None:
     assert np.median(distance_to_palette(unique)) > 0.15
 
 
-def test_near_duplicate_groups() -> None:
-    def groups(near_duplicates: bool) -> list[list]:
-        scene = generate_scene(np.random.default_rng(1), 25, near_duplicates=near_duplicates)
+def test_near_duplicate_groups_of_both_kinds() -> None:
+    def groups(seed: int, near_duplicates: bool) -> list[list]:
+        scene = generate_scene(np.random.default_rng(seed), 25, near_duplicates=near_duplicates)
         by_key: dict[str, list] = {}
         for obj in scene.objects:
             by_key.setdefault(obj.asset.key, []).append(obj)
         return [members for members in by_key.values() if len(members) > 1]
 
-    found = groups(True)
-    assert found
+    found = [members for seed in range(4) for members in groups(seed, True)]
+    kinds = {"near_duplicate_part": 0, "near_duplicate_scale": 0}
     for members in found:
         assert 2 <= len(members) <= 4
         assert len({obj.colour for obj in members}) == 1
-        assert len({obj.placement.mesh_scale for obj in members}) == 1
-        assert all("near_duplicate" in obj.tags for obj in members)
+        (kind,) = {tag for obj in members for tag in obj.tags if tag in kinds}
+        kinds[kind] += 1
+        assert all({"near_duplicate", kind} <= set(obj.tags) for obj in members)
         parts = [obj.detail for obj in members if obj.detail is not None]
-        assert len(parts) == len(members) - 1
-        assert len({part.colour for part in parts}) == 1
-        assert len({part.half_extents for part in parts}) == len(parts), "copies must differ by the part's shape"
-    assert groups(False) == []
+        if kind == "near_duplicate_part":
+            assert len({obj.placement.mesh_scale for obj in members}) == 1
+            assert len(parts) == len(members) - 1
+            assert len({part.colour for part in parts}) == 1
+            assert len({part.half_extents for part in parts}) == len(parts), "copies must differ by the part's shape"
+        else:
+            assert parts == []
+            scales = sorted(obj.placement.mesh_scale[0] for obj in members)
+            steps = np.array(scales[1:]) / np.array(scales[:-1])
+            assert np.all((steps > 1.15 - 1e-9) & (steps < 1.2 + 1e-9)), f"size steps {steps}"
+    assert min(kinds.values()) > 0, kinds
+    assert groups(1, False) == []
 
 
 def floor_colour(simulator: SceneSimulator, trial: str) -> np.ndarray:
@@ -268,6 +278,23 @@ def test_lighting_change_between_trials() -> None:
             ratios[change] = floor_colour(simulator, "new") / floor_colour(simulator, "reference")
     assert np.abs(ratios[True] - 1).max() > 0.1
     assert np.abs(ratios[False] - 1).max() < 0.05
+
+
+def test_unrelated_light_is_lower_harder_and_of_any_colour() -> None:
+    rng = np.random.default_rng(0)
+    lights = {kind: [draw_lighting(rng, kind) for _ in range(300)] for kind in ("changed", "unrelated")}
+    elevation = {kind: np.degrees(np.arcsin([light.direction[2] for light in drawn])) for kind, drawn in lights.items()}
+    assert elevation["changed"].min() > 45 and elevation["unrelated"].min() < 25
+    assert max(light.ambient for light in lights["unrelated"]) < min(light.ambient for light in lights["changed"])
+    assert {light.colour[0] == 1.0 for light in lights["unrelated"]} == {True, False}  # warm and cool
+    assert all(light.colour[2] == 1.0 for light in lights["changed"])
+    simulators = {}
+    for unrelated in (False, True):
+        config = SimConfig(6, frames=1, width=32, height=24, num_objects=4, realism=Realism(unrelated_light=unrelated))
+        with SceneSimulator(config) as simulator:
+            simulators[unrelated] = simulator.lighting
+    assert simulators[False]["reference"] == simulators[True]["reference"]
+    assert simulators[False]["new"] != simulators[True]["new"]
 
 
 def first_frame(realism: Realism, **overrides) -> object:
@@ -325,7 +352,7 @@ def test_cli_writes_trials_and_refuses_to_overwrite(tmp_path: Path,
 
 
 SEGMENTER_SEED = 7
-SEGMENTER_SCENE = {"frames": 30, "width": 160, "height": 120, "num_objects": 12}
+SEGMENTER_SCENE = {"frames": 40, "width": 160, "height": 120, "num_objects": 12}
 SEGMENTERS = {
     "plain": None,
     "default": Segmenter(),

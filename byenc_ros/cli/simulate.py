@@ -78,6 +78,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="depth as Image (raw, default) or compressedDepth png on <topic>/compressedDepth")
     parser.add_argument("--mask-format", choices=("raw", "png"), default="raw",
                         help="instance masks as Image (raw, default) or png CompressedImage on <topic>/compressed")
+    parser.add_argument("--unrelated-light", action="store_true",
+                        help="the new trial's light unrelated to the reference one: any direction and height down "
+                             "to 17 degrees, harder light with deeper shadows, any colour temperature, exposure "
+                             "0.65-1.35 (default: a cooler light from another direction, exposure -15..-28 or "
+                             "+15..+30 %%)")
     parser.add_argument("--easy", action="store_true", help="turn every realism option off")
     segmenter_group = parser.add_argument_group(
         "segmenter model", "masks as a per-frame segmenter gives them (applied in this order: merge, split, miss, "
@@ -95,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     for name, meaning in REALISM_FLAGS.items():
         parser.add_argument(f"--no-{name.replace('_', '-')}", dest=name, action="store_false", help=meaning)
     args = parser.parse_args(argv)
-    realism = Realism(**{name: getattr(args, name) for name in REALISM_FLAGS})
+    realism = Realism(**{name: getattr(args, name) for name in REALISM_FLAGS}, unrelated_light=args.unrelated_light)
     if args.easy:
         realism = Realism.easy()
     existing = [str(args.out / trial) for trial in TRIALS if (args.out / trial).exists()]

@@ -26,6 +26,8 @@ THIN_M = 0.03  # smallest bounding-box side below which an object is tagged "thi
 # half extents (m) of the parts that tell near-duplicate copies apart: plate, post, bar, cube
 DETAIL_SHAPES_M = ((0.02, 0.02, 0.005), (0.01, 0.01, 0.025), (0.025, 0.008, 0.008), (0.015, 0.015, 0.015))
 MIN_MOVE_M = 0.3  # a moved object ends at least this far from where it was
+NEAR_DUPLICATE_KINDS = ("part", "scale")  # copies told apart by an attached part / by their size alone
+SCALE_STEP = (1.15, 1.2)  # each member of a "scale" group is this much larger than the next
 
 PALETTE: dict[str, tuple[float, float, float]] = {
     "white": (0.90, 0.90, 0.88),
@@ -505,23 +507,36 @@ class ObjectFactory:
         centre = (0.7 * float(top[0]), 0.7 * float(top[1]), float(top[2]) + half_extents[2])
         return DetailPart(half_extents, centre, colour)
 
-    def group(self, size: int) -> list[SceneObject]:
-        """Copies of one product (mesh, size and colour); each but the first carries a small part, all parts
-        in one colour and each of another shape, so only the part's geometry tells two copies apart."""
+    def group(self, size: int, kind: str) -> list[SceneObject]:
+        """Copies of one product (mesh and colour); tags "near_duplicate" and "near_duplicate_<kind>".
+
+        part: the same size, each copy but the first carries a small part, all parts in one colour and each
+        of another shape, so only the part's geometry tells two copies apart. scale: no part, each copy
+        SCALE_STEP larger than the next (nested bowls, two sizes of one can), so only the size does."""
+        if kind not in NEAR_DUPLICATE_KINDS:
+            raise ValueError(f"near-duplicate kind {kind!r}; known: {', '.join(NEAR_DUPLICATE_KINDS)}")
         if not 2 <= size <= len(DETAIL_SHAPES_M) + 1:
             raise ValueError(f"near-duplicate group of {size}: 2 to {len(DETAIL_SHAPES_M) + 1} copies")
         asset = self.next_asset(near_duplicate=True)
         colour_name, colour = self.colours.draw()
+        tags = ("near_duplicate", f"near_duplicate_{kind}")
+        if kind == "scale":
+            smallest = float(self.rng.uniform(*asset.size_range))
+            steps = np.cumprod([1.0, *self.rng.uniform(*SCALE_STEP, size - 1)])
+            return [self.make(asset, place_mesh(asset, smallest * float(step)), colour, None, tags)
+                    for step in steps]
         _, part_colour = self.colours.draw((colour_name,))
         base_size = float(self.rng.uniform(*asset.size_range))
         placement = place_mesh(asset, base_size)
         shapes = [DETAIL_SHAPES_M[int(i)] for i in self.rng.permutation(len(DETAIL_SHAPES_M))[: size - 1]]
         parts = [None, *(self.detail_part(placement, shape, part_colour) for shape in shapes)]
-        return [self.make(asset, placement, colour, part, ("near_duplicate",)) for part in parts]
+        return [self.make(asset, placement, colour, part, tags) for part in parts]
 
 
-def make_objects(factory: ObjectFactory, count: int, near_duplicates: bool) -> list[SceneObject]:
-    """`count` objects; with near_duplicates, 1-3 groups of 2-4 copies among them (at most half of all)."""
+def make_objects(factory: ObjectFactory, count: int, near_duplicates: bool,
+                 kind_rng: np.random.Generator) -> list[SceneObject]:
+    """`count` objects; with near_duplicates, 1-3 groups of 2-4 copies among them (at most half of all), each
+    group's kind ("part" or "scale", equally likely) drawn from kind_rng."""
     rng = factory.rng
     objects: list[SceneObject] = []
     if near_duplicates:
@@ -529,7 +544,7 @@ def make_objects(factory: ObjectFactory, count: int, near_duplicates: bool) -> l
             size = int(rng.integers(2, 5))
             if len(objects) + size > count // 2:
                 break
-            objects.extend(factory.group(size))
+            objects.extend(factory.group(size, NEAR_DUPLICATE_KINDS[int(kind_rng.integers(2))]))
     while len(objects) < count:
         objects.append(factory.single())
     return objects
@@ -540,12 +555,12 @@ def generate_scene(rng: np.random.Generator, num_objects: int | None = None, mov
                    near_duplicates: bool = True) -> Scene:
     """Room, furniture, reference objects, and the new trial's changes (moved, added, removed).
 
-    Room, object choice, colours and layout draw from separate streams of `rng`, so the palette
-    option changes colours only.
+    Room, object choice, colours, layout and near-duplicate kinds draw from separate streams of `rng`, so the
+    palette option changes colours only.
     """
     if not 0.0 <= move_fraction <= 1.0:
         raise ValueError(f"move fraction {move_fraction} outside [0, 1]")
-    room_rng, object_rng, colour_rng, rng = rng.spawn(4)
+    room_rng, object_rng, colour_rng, rng, kind_rng = rng.spawn(5)
     count = int(object_rng.integers(15, 31)) if num_objects is None else int(num_objects)
     if count < 1 or remove > count or add < 0 or remove < 0:
         raise ValueError(f"cannot remove {remove} / add {add} with {count} objects")
@@ -556,7 +571,7 @@ def generate_scene(rng: np.random.Generator, num_objects: int | None = None, mov
     wall_colours = [jitter_colour(room_rng, (0.85, 0.84, 0.8)) for _ in range(4)]
     furniture = make_furniture(room_rng, inner_half)
     factory = ObjectFactory(object_rng, ColourSource(colour_rng, palette))
-    candidates = make_objects(factory, count, near_duplicates)
+    candidates = make_objects(factory, count, near_duplicates, kind_rng)
 
     reference = Placer(rng, inner_half, furniture)
     objects: list[SceneObject] = []

@@ -53,6 +53,7 @@ TRIAL_GAP_NS = 86_400 * 10**9  # the new trial is recorded a day after the refer
 MIN_SEEN_PIXELS = 50
 OCCLUDED_MEDIAN_RATIO = 0.35  # see SceneSimulator.occluded_objects
 MAX_INSTANCE_ID = 65535
+LIGHT_KINDS = ("reference", "changed", "unrelated")
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,7 @@ class Realism:
     lighting_change: bool = True
     depth_noise: bool = True
     mask_noise: bool = True
+    unrelated_light: bool = False  # with lighting_change: a new-trial light unrelated to the reference one
 
     @classmethod
     def easy(cls) -> Realism:
@@ -122,16 +124,31 @@ class Lighting:
     gain: tuple[float, float, float]
 
 
-def draw_lighting(rng: np.random.Generator, warm: bool) -> Lighting:
-    azimuth, elevation = rng.uniform(0, 2 * math.pi), rng.uniform(0.8, 1.3)
+def draw_lighting(rng: np.random.Generator, kind: str) -> Lighting:
+    """A light of kind "reference" (warm, high, exposure 1-1.1), "changed" (cool, another direction, exposure
+    0.72-0.85 or 1.15-1.3) or "unrelated" (any colour temperature, direction and height down to 17 degrees
+    above the horizon, harder light: less ambient, more diffuse, so deeper and longer shadows; exposure
+    0.65-1.35, white balance +-15 %)."""
+    if kind not in LIGHT_KINDS:
+        raise ValueError(f"light kind {kind!r}; known: {', '.join(LIGHT_KINDS)}")
+    unrelated = kind == "unrelated"
+    azimuth, elevation = rng.uniform(0, 2 * math.pi), rng.uniform(0.3, 1.4) if unrelated else rng.uniform(0.8, 1.3)
     horizontal = math.cos(elevation)
     direction = (horizontal * math.cos(azimuth), horizontal * math.sin(azimuth), math.sin(elevation))
+    warm = kind == "reference" or (unrelated and rng.uniform() < 0.5)
     colour = (1.0, rng.uniform(0.9, 0.96), rng.uniform(0.78, 0.88)) if warm else (
         rng.uniform(0.85, 0.92), rng.uniform(0.93, 0.98), 1.0)
     darker, brighter = rng.uniform(0.72, 0.85), rng.uniform(1.15, 1.3)
-    exposure = rng.uniform(1.0, 1.1) if warm else rng.choice([darker, brighter])
-    balance = (rng.uniform(0.92, 1.08), 1.0, rng.uniform(0.92, 1.08))
-    ambient, diffuse, specular = rng.uniform(0.5, 0.7), rng.uniform(0.3, 0.45), rng.uniform(0.05, 0.15)
+    if kind == "reference":
+        exposure = rng.uniform(1.0, 1.1)
+    else:
+        exposure = rng.uniform(0.65, 1.35) if unrelated else rng.choice([darker, brighter])
+    balance_range = (0.85, 1.15) if unrelated else (0.92, 1.08)
+    balance = (rng.uniform(*balance_range), 1.0, rng.uniform(*balance_range))
+    if unrelated:
+        ambient, diffuse, specular = rng.uniform(0.25, 0.45), rng.uniform(0.5, 0.8), rng.uniform(0.05, 0.3)
+    else:
+        ambient, diffuse, specular = rng.uniform(0.5, 0.7), rng.uniform(0.3, 0.45), rng.uniform(0.05, 0.15)
     return Lighting(tuple(float(v) for v in direction), tuple(float(v) for v in colour), float(ambient),
                     float(diffuse), float(specular), tuple(float(exposure * b) for b in balance))
 
@@ -328,8 +345,9 @@ class SceneSimulator:
         self.trajectories = {trial: camera_trajectory(trajectory_rng, self.scene, config.frames)
                              for trial in TRIALS}
         light_rng = np.random.default_rng(light_seed)
-        reference_light = draw_lighting(light_rng, warm=True)
-        new_light = draw_lighting(light_rng, warm=False) if realism.lighting_change else reference_light
+        reference_light = draw_lighting(light_rng, "reference")
+        new_light = (draw_lighting(light_rng, "unrelated" if realism.unrelated_light else "changed")
+                     if realism.lighting_change else reference_light)
         self.lighting = {"reference": reference_light, "new": new_light}
         self.instance_ids = self._draw_instance_ids(np.random.default_rng(id_seed))
         self.K = intrinsics(config.width, config.height)
