@@ -132,9 +132,29 @@ class _MaxPooledLinear(torch.autograd.Function):
         return grad_hidden.reshape(batch, count, channels), grad_weight, None
 
 
+INFERENCE_POOL_BYTES = 1 << 21
+"""Bytes of the product block of `max_pooled_linear` without a gradient (at least one cloud): the 2 MB L2.
+1024 x 256-point products took 0.5 ms per cloud in blocks of 1-2 clouds, 0.8 through the training path
+(16-cloud blocks of 16 MB, the winners' indices kept), batch 32, load 3.7."""
+
+
 def max_pooled_linear(hidden: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """(B, N, C) points, (O, C) weight -> (B, O): the max over points of a bias-free Linear's output."""
-    return _MaxPooledLinear.apply(hidden, weight, False)[0]
+    """(B, N, C) points, (O, C) weight -> (B, O): the max over points of a bias-free Linear's output.
+
+    Without a gradient to compute, the max of each cache-sized block of the product (no winners kept)."""
+    if torch.is_grad_enabled() and (hidden.requires_grad or weight.requires_grad):
+        return _MaxPooledLinear.apply(hidden, weight, False)[0]
+    batch, count, channels = hidden.shape
+    width = weight.shape[0]
+    chunk = max(1, INFERENCE_POOL_BYTES // (width * count * hidden.element_size()))
+    values = torch.empty(batch, width, dtype=hidden.dtype, device=hidden.device)
+    product = torch.empty(width, min(batch, chunk) * count, dtype=hidden.dtype, device=hidden.device)
+    for first in range(0, batch, chunk):
+        part = hidden[first : first + chunk]
+        out = product[:, : len(part) * count]
+        torch.mm(weight, part.reshape(-1, channels).T, out=out)
+        values[first : first + len(part)] = out.view(width, len(part), count).amax(dim=-1).T
+    return values
 
 
 def max_pooled_linear_norm(hidden: torch.Tensor, linear: nn.Linear, norm: nn.BatchNorm1d) -> torch.Tensor:

@@ -13,7 +13,16 @@ from scipy.spatial import cKDTree
 from synthetic_shapes import make_scene
 
 from byenc_ros.checkpoint import CheckpointError, EmbeddingModel, EncoderCheckpoint
-from byenc_ros.encoders import DGCNN, EdgeConv, PointNet, ProjectionHead, build_encoder, fold_batchnorm, knn_indices
+from byenc_ros.encoders import (
+    DGCNN,
+    EdgeConv,
+    PointNet,
+    ProjectionHead,
+    build_encoder,
+    fold_batchnorm,
+    knn_indices,
+    max_pooled_linear,
+)
 from byenc_ros.preprocess import augment, preprocess_batch, preprocess_points
 
 
@@ -154,6 +163,20 @@ def test_pointnet_pooling_equals_linear_batchnorm_max_in_train_and_eval_mode(mom
     with torch.inference_mode():
         got, expected = fused.pooled_features(points), plain_pooled_features(plain, points)
     torch.testing.assert_close(got, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_max_pooled_linear_without_gradient_equals_the_max_of_the_product():
+    """Blocks of whole clouds (here one cloud each, 1024 x 300 floats > 1 MB) give the same maxima as the
+    training path and as the product formed at once."""
+    torch.manual_seed(4)
+    hidden, weight = torch.relu(torch.randn(5, 300, 128)), torch.randn(1024, 128, requires_grad=True)
+    expected = (hidden @ weight.T).max(dim=1).values
+    trained = max_pooled_linear(hidden, weight)
+    assert trained.requires_grad
+    with torch.inference_mode():
+        inferred = max_pooled_linear(hidden, weight)
+    torch.testing.assert_close(inferred, expected.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(inferred, trained.detach(), rtol=1e-5, atol=1e-5)
 
 
 @pytest.mark.parametrize("arch", ["pointnet", "dgcnn"])
