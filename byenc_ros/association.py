@@ -202,6 +202,7 @@ class AssociationState:
         weight: float = 1.0,
         min_score: float | Mapping[int, float] | None = None,
         excluded: Collection[tuple[int, int]] = (),
+        shares: ScoreMatrix | None = None,
     ) -> Assignment:
         """Hungarian assignment maximising the sum of A = A_BYE + weight * other.
 
@@ -211,12 +212,13 @@ class AssociationState:
         by dropping pairs afterwards); one number for every row, or {new id: score} (rows not in it have no
         such option; float("inf"): the row never matches); None (default) matches as many pairs as possible,
         as in the paper. excluded: (new id, reference id) pairs that may not match; such a row takes another
-        pair with a positive score or, without a min score of its own, the "new object" option."""
+        pair with a positive score or, without a min score of its own, the "new object" option. shares: A_BYE
+        to use instead of the vote shares (`probabilities()`; open_world.fit_weighted_shares), same ids."""
         if not np.isfinite(weight) or weight < 0:
             raise ValueError(f"weight must be finite and >= 0, got {weight}")
         if isinstance(min_score, int | float) and not np.isfinite(min_score):
             raise ValueError(f"min_score must be finite, got {min_score}")
-        bye = self.probabilities()
+        bye = self.probabilities() if shares is None else shares
         if other is not None:
             foreign = np.setdiff1d(other.reference_ids, self._reference_ids)
             if foreign.size:

@@ -78,14 +78,16 @@ def majority_assignment(state: AssociationState, novel: frozenset[int] = frozens
 
 def method_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None,
                       weight: float = 1.0, novel: frozenset[int] = frozenset(),
-                      excluded: Collection[tuple[int, int]] = ()) -> Assignment:
+                      excluded: Collection[tuple[int, int]] = (), shares: ScoreMatrix | None = None) -> Assignment:
     """The assignment of a method from the vote tallies and, for a provider method, A_other (None: not yet
     scored, the votes alone decide). New instances in `novel` (byenc_ros.open_world.novel_ids) take their
     "new object" option: no reference id; a provider alone has no votes, hence no novelty, and ignores it.
-    excluded: (new id, reference id) pairs that may not match (AssociationState.assign)."""
+    excluded: (new id, reference id) pairs that may not match; shares: A_BYE instead of the vote shares (both as in
+    AssociationState.assign; the majority rule counts votes, so shares do not change it)."""
     if method.name == "bye-majority":
         return majority_assignment(state, novel, excluded)
     if not method.votes:
         return AssociationState(state.reference_ids).assign(other, excluded=excluded)
     return state.assign(other if method.provider else None, weight=weight,
-                        min_score=dict.fromkeys(novel, float("inf")) if novel else None, excluded=excluded)
+                        min_score=dict.fromkeys(novel, float("inf")) if novel else None, excluded=excluded,
+                        shares=shares)

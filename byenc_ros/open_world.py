@@ -21,7 +21,7 @@ import numpy as np
 from byenc_ros.association import Assignment, AssociationState, ScoreMatrix
 from byenc_ros.methods import MIN_CLOUD_POINTS, Method, method_assignment
 from byenc_ros.novelty import NoveltyThreshold, novelty_score
-from byenc_ros.registration import RigidMotion, register
+from byenc_ros.registration import MAX_DISTANCE_M, RigidMotion, register
 from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
 
 DEFAULT_MOVED_THRESHOLD_M = 0.10
@@ -31,6 +31,9 @@ DEFAULT_MIN_OVERLAP = 0.88
 # a new instance whose cloud fits a reference object's where that object stood (registered motion at most this)
 # is that object (dev scenes: unmoved objects' motion <= 1.3 cm, moved objects' >= 28 cm)
 IN_PLACE_MAX_M = 0.05
+# pairs with at least this vote share are registered, and their share weighted by how well their clouds fit
+MIN_FIT_SHARE = 0.05
+MIN_FIT_QUALITY = 1e-3  # a registered pair keeps a positive share, however poor its fit
 
 
 @dataclass(frozen=True)
@@ -129,6 +132,29 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
     return matches
 
 
+def fit_quality(motion: RigidMotion) -> float:
+    """How well a registered pair's clouds fit, in (0, 1]: their overlap times 1 - inlier rmse / MAX_DISTANCE_M."""
+    return max(motion.overlap * (1.0 - motion.rmse / MAX_DISTANCE_M), MIN_FIT_QUALITY)
+
+
+def fit_weighted_shares(state: AssociationState, registrations: PairRegistrations,
+                        min_share: float = MIN_FIT_SHARE) -> ScoreMatrix:
+    """A_BYE with every vote share of at least min_share multiplied by its pair's `fit_quality` (pairs that cannot
+    be registered, or with smaller shares, as they are). Two new instances that vote for one reference object
+    with near-equal shares are told apart by which cloud fits it: fresh scene 5501, an added look-alike of a
+    lego took the lego's id with 0.96 of its votes against the moved lego's 0.91, while the lego fits its
+    reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs 0.70 cm); with the weights it keeps its id, and
+    on 34 other scenes (dev, fresh and 320x240) no assignment changed."""
+    shares = state.probabilities()
+    weighted = shares.scores.copy()
+    for row, new_id in enumerate(shares.new_ids.tolist()):
+        for col in np.flatnonzero(weighted[row] >= min_share):
+            motion = registrations.motion(new_id, int(shares.reference_ids[col]))
+            if motion is not None:
+                weighted[row, col] *= fit_quality(motion)
+    return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
+
+
 def _with_matches(assignment: Assignment, matches: Mapping[int, int]) -> Assignment:
     """The assignment with some pairs set (their new and reference ids taken by nobody else)."""
     matches = {n: r for n, r in matches.items() if n in assignment.new_ids}
@@ -148,16 +174,19 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     a pair without a single vote may not match either: a provider's score alone makes no id (an added object
     that looks like a removed one would take its id; dev and fresh open scenes: added F1 0.89 -> 0.93).
     An object found in its old place (`in_place_matches`) keeps its id whatever the votes say: a look-alike
-    elsewhere can take most of its votes (fresh scene 5401: two unmoved look-alikes swapped by the Hungarian)."""
+    elsewhere can take most of its votes (fresh scene 5401: two unmoved look-alikes swapped by the Hungarian).
+    The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
+    object, the one whose cloud fits it better takes it."""
     in_place = in_place_matches(state, registrations, min_overlap)
     taken = set(in_place.values())
     pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
               if (n in in_place or r in taken) and in_place.get(n) != r}
     novel = novel - set(in_place)
     unvoted = unvoted_pairs(state) - set(in_place.items()) if method.votes and method.provider else set()
+    shares = fit_weighted_shares(state, registrations) if method.votes and method.name != "bye-majority" else None
     misfits: set[tuple[int, int]] = set()
     for _ in range(rounds):
-        assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits | pinned)
+        assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits | pinned, shares)
         found = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
                  if (motion := registrations.motion(new_id, reference_id)) is not None
                  and motion.overlap < min_overlap}
@@ -166,7 +195,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
         misfits |= found
     # still unsettled after `rounds`: every instance with a misfit takes the new-object option
     return _with_matches(method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
-                                           unvoted | misfits | pinned), in_place)
+                                           unvoted | misfits | pinned, shares), in_place)
 
 
 def describe_changes(

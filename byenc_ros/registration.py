@@ -30,6 +30,8 @@ from scipy.spatial import cKDTree
 
 from byenc_ros.conversions import rotation_to_quaternion
 
+MAX_DISTANCE_M = 0.02  # default inlier distance of a registration: fitness and rmse are measured within it
+
 
 @dataclass(frozen=True)
 class RigidMotion:
@@ -134,7 +136,7 @@ def _icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, start
         o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=iterations)).transformation
 
 
-def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = 0.02,
+def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01, max_distance_m: float = MAX_DISTANCE_M,
              yaw_steps: int = 36, refine: int = 6, tie_score: float = 0.02, colour_weight: float = 0.5,
              iterations: int = 50, upright: bool = True, density_share: float = 0.7) -> RigidMotion:
     """Motion of an object from its reference cloud to its new cloud ((N, 3) world XYZ or (N, 6) XYZ + RGB in

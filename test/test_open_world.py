@@ -19,6 +19,8 @@ from byenc_ros.open_world import (
     DEFAULT_MIN_OVERLAP,
     PairRegistrations,
     describe_changes,
+    fit_quality,
+    fit_weighted_shares,
     in_place_matches,
     novel_ids,
     verified_assignment,
@@ -267,6 +269,29 @@ def test_an_object_found_fitting_its_old_place_keeps_its_id_whatever_a_look_alik
     assert method_assignment(bye, state, None).matches == {10: 2, 11: 1, 12: 3}  # the votes alone swap them
     for method in (bye, majority):
         assert verified_assignment(method, state, None, 1.0, frozenset(), registrations).matches == {10: 1, 11: 2}
+
+
+def test_of_two_instances_with_near_equal_shares_for_one_object_the_better_fitting_cloud_takes_it():
+    centre = L_SHAPE[:, :3].mean(axis=0)
+    look_alike = np.hstack([(L_SHAPE[:, :3] - centre) * 1.1 + centre, L_SHAPE[:, 3:]])  # 10 % larger, same colour
+    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1] * 9 + [2])  # 10 is the moved L shape: 0.9 of its votes for 1
+    state.add_votes(11, [1] * 29 + [2])  # 11 is an added look-alike elsewhere: 0.97 for 1
+    new = {10: moved(L_SHAPE, yaw_motion(40.0, (1.0, -1.0, 0.0))),
+           11: moved(look_alike, yaw_motion(-60.0, (-1.0, 1.0, 0.0)))}
+    registrations = PairRegistrations(new, {1: L_SHAPE, 2: cube})
+    bye = parse_method("bye")
+    assert method_assignment(bye, state, None).matches == {11: 1, 10: 2}  # the shares alone
+    right, wrong = registrations.motion(10, 1), registrations.motion(11, 1)
+    assert wrong.overlap >= DEFAULT_MIN_OVERLAP  # the look-alike passes the geometric check
+    assert fit_quality(right) > fit_quality(wrong)
+    weighted = fit_weighted_shares(state, registrations)
+    shares = state.probabilities()
+    assert weighted.scores[0, 0] == pytest.approx(0.9 * fit_quality(right))
+    assert weighted.scores[1, 1] == shares.scores[1, 1]  # 1 / 30: below the share that is registered
+    verified = verified_assignment(bye, state, None, 1.0, frozenset(), registrations)
+    assert verified.reference_of(10) == 1 and verified.reference_of(11) != 1
 
 
 def test_an_excluded_pair_never_matches_and_its_row_needs_a_positive_score():
