@@ -76,13 +76,13 @@ def success_table(reports: list[SuccessReport]) -> str:
         return "-" if not pair or not pair[1] else f"{100.0 * pair[0] / pair[1]:5.1f}% ({pair[0]}/{pair[1]})"
 
     width = max(16, *(len(r.method) + 2 for r in reports))
-    header = f"{'':<22}" + "".join(f"{r.method:>{width}}" for r in reports)
-    lines = [header, f"{'overall':<22}" + "".join(f"{cell([r.correct, r.total]):>{width}}" for r in reports)]
-    for title, attribute in (("tag", "by_tag"), ("category", "by_category")):
-        keys = sorted({key for r in reports for key in getattr(r, attribute)})
-        for key in keys:
-            lines.append(f"{title + ' ' + key:<22}"
-                         + "".join(f"{cell(getattr(r, attribute).get(key)):>{width}}" for r in reports))
+    rows = [(f"{title} {key}", attribute, key) for title, attribute in (("tag", "by_tag"), ("category", "by_category"))
+            for key in sorted({key for r in reports for key in getattr(r, attribute)})]
+    label = max([22, *(len(name) + 1 for name, _, _ in rows)])
+    header = f"{'':<{label}}" + "".join(f"{r.method:>{width}}" for r in reports)
+    lines = [header, f"{'overall':<{label}}" + "".join(f"{cell([r.correct, r.total]):>{width}}" for r in reports)]
+    for name, attribute, key in rows:
+        lines.append(f"{name:<{label}}" + "".join(f"{cell(getattr(r, attribute).get(key)):>{width}}" for r in reports))
     return "\n".join(lines)
 
 
