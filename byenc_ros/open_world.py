@@ -109,8 +109,11 @@ def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
 def in_place_matches(state: AssociationState, registrations: PairRegistrations,
                      min_overlap: float = DEFAULT_MIN_OVERLAP) -> dict[int, int]:
     """New instances found standing where a reference object stood, their clouds fitting (overlap >= min_overlap,
-    registered motion <= IN_PLACE_MAX_M): new id -> reference id. A reference object fitted in place by two new
-    instances, or a new instance fitting two, keeps the better overlap."""
+    registered motion <= IN_PLACE_MAX_M) and at least one of their votes for it: new id -> reference id. A
+    reference object fitted in place by two new instances, or a new instance fitting two, keeps the better
+    overlap. The vote: a moved flat jenga block landed where a flat object of another shape had stood and fitted
+    it (fresh scene 5804, overlap 0.95, 3.9 cm) with none of its 1470 votes for it; on 41 other scenes every
+    right in-place pair had at least 5 votes."""
     centres = {r: c[:, :3].mean(axis=0) for r, c in registrations.reference_clouds.items()}
     fits = []
     for new_id in state.new_ids:
@@ -118,9 +121,10 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
         if cloud is None:
             continue
         centre = cloud[:, :3].mean(axis=0)
+        voted = state.tally(new_id)
         for reference_id, reference_centre in centres.items():
-            if np.linalg.norm(centre - reference_centre) > 4.0 * IN_PLACE_MAX_M:  # partial views shift centroids
-                continue
+            if reference_id not in voted or np.linalg.norm(centre - reference_centre) > 4.0 * IN_PLACE_MAX_M:
+                continue  # no vote for it, or too far (partial views shift centroids, hence 4x)
             motion = registrations.motion(new_id, reference_id)
             if (motion is not None and motion.overlap >= min_overlap
                     and motion.moved_distance(reference_centre) <= IN_PLACE_MAX_M):

@@ -271,6 +271,17 @@ def test_an_object_found_fitting_its_old_place_keeps_its_id_whatever_a_look_alik
         assert verified_assignment(method, state, None, 1.0, frozenset(), registrations).matches == {10: 1, 11: 2}
 
 
+def test_an_object_fitting_another_objects_old_place_without_a_vote_for_it_is_not_that_object():
+    plate = box_surface(np.array([1.0, 0.0, 0.01]), np.array([0.10, 0.05, 0.01]), 3000, (0.5, 0.5, 0.5))
+    state = AssociationState([1, 2])
+    state.add_votes(10, [2] * 10)  # 10 is 2, moved onto the spot where the similar flat 1 stood
+    registrations = PairRegistrations({10: plate[::2]}, {1: plate[1::2], 2: moved(plate, yaw_motion(0.0, (2, 0, 0)))})
+    assert registrations.motion(10, 1).overlap >= DEFAULT_MIN_OVERLAP  # it fits 1's old place
+    assert in_place_matches(state, registrations) == {}
+    state.add_votes(10, [1])  # one vote for 1: the shape in 1's place decides
+    assert in_place_matches(state, registrations) == {10: 1}
+
+
 def test_of_two_instances_with_near_equal_shares_for_one_object_the_better_fitting_cloud_takes_it():
     centre = L_SHAPE[:, :3].mean(axis=0)
     look_alike = np.hstack([(L_SHAPE[:, :3] - centre) * 1.1 + centre, L_SHAPE[:, 3:]])  # 10 % larger, same colour
