@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import copy
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import torch
 from torch import nn
@@ -53,6 +53,19 @@ of 128 took 83-102 ms (product + max) in one product, 44-50 ms in chunks of 16, 
 (2 cores)."""
 
 
+def _chunked_products(hidden: torch.Tensor, weight: torch.Tensor, chunk: int) -> Iterator[tuple[slice, torch.Tensor]]:
+    """(B, N, C) points, (O, C) weight -> (clouds, (O, clouds, N) product) for `chunk` clouds at a time, each
+    product written into one reused buffer (valid until the next one)."""
+    batch, count, channels = hidden.shape
+    width = weight.shape[0]
+    buffer = torch.empty(width, min(batch, chunk) * count, dtype=hidden.dtype, device=hidden.device)
+    for first in range(0, batch, chunk):
+        part = hidden[first : first + chunk]
+        out = buffer[:, : len(part) * count]
+        torch.mm(weight, part.reshape(-1, channels).T, out=out)
+        yield slice(first, first + len(part)), out.view(width, len(part), count)
+
+
 class _MaxPooledLinear(torch.autograd.Function):
     """max over points of hidden @ weight.T, and with `moments` also the mean and biased variance of
     hidden @ weight.T over all points (from hidden's mean and covariance: weighted = W Sigma); the max's
@@ -66,14 +79,8 @@ class _MaxPooledLinear(torch.autograd.Function):
         width = weight.shape[0]
         values = torch.empty(width, batch, dtype=hidden.dtype, device=hidden.device)
         winners = torch.empty(width, batch, dtype=torch.long, device=hidden.device)
-        product = torch.empty(width, min(batch, POOL_CHUNK) * count, dtype=hidden.dtype, device=hidden.device)
-        for first in range(0, batch, POOL_CHUNK):
-            part = hidden[first : first + POOL_CHUNK]
-            out = product[:, : len(part) * count]
-            torch.mm(weight, part.reshape(-1, channels).T, out=out)
-            values[:, first : first + len(part)], winners[:, first : first + len(part)] = out.view(
-                width, len(part), count
-            ).max(dim=-1)
+        for clouds, product in _chunked_products(hidden, weight, POOL_CHUNK):
+            values[:, clouds], winners[:, clouds] = product.max(dim=-1)
         mean = variance = input_mean = weighted = hidden.new_empty(0)
         if moments:
             flat = hidden.reshape(batch * count, channels)
@@ -144,16 +151,12 @@ def max_pooled_linear(hidden: torch.Tensor, weight: torch.Tensor) -> torch.Tenso
     Without a gradient to compute, the max of each cache-sized block of the product (no winners kept)."""
     if torch.is_grad_enabled() and (hidden.requires_grad or weight.requires_grad):
         return _MaxPooledLinear.apply(hidden, weight, False)[0]
-    batch, count, channels = hidden.shape
+    batch, count, _ = hidden.shape
     width = weight.shape[0]
-    chunk = max(1, INFERENCE_POOL_BYTES // (width * count * hidden.element_size()))
     values = torch.empty(batch, width, dtype=hidden.dtype, device=hidden.device)
-    product = torch.empty(width, min(batch, chunk) * count, dtype=hidden.dtype, device=hidden.device)
-    for first in range(0, batch, chunk):
-        part = hidden[first : first + chunk]
-        out = product[:, : len(part) * count]
-        torch.mm(weight, part.reshape(-1, channels).T, out=out)
-        values[first : first + len(part)] = out.view(width, len(part), count).amax(dim=-1).T
+    chunk = max(1, INFERENCE_POOL_BYTES // (width * count * hidden.element_size()))
+    for clouds, product in _chunked_products(hidden, weight, chunk):
+        values[clouds] = product.amax(dim=-1).T
     return values
 
 
