@@ -148,7 +148,7 @@ def fit_weighted_shares(state: AssociationState, registrations: PairRegistration
     with near-equal shares are told apart by which cloud fits it: fresh scene 5501, an added look-alike of a
     lego took the lego's id with 0.96 of its votes against the moved lego's 0.91, while the lego fits its
     reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs 0.70 cm); with the weights it keeps its id, and
-    on 34 other scenes (dev, fresh and 320x240) no assignment changed."""
+    on 34 other scenes (dev, fresh and 320x240) and 25 fresh ones no assignment changed."""
     shares = state.probabilities()
     weighted = shares.scores.copy()
     for row, new_id in enumerate(shares.new_ids.tolist()):
@@ -177,8 +177,9 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     made again (the new instance may then take another reference object, or none: "added"). With a provider,
     a pair without a single vote may not match either: a provider's score alone makes no id (an added object
     that looks like a removed one would take its id; dev and fresh open scenes: added F1 0.89 -> 0.93).
-    An object found in its old place (`in_place_matches`) keeps its id whatever the votes say: a look-alike
-    elsewhere can take most of its votes (fresh scene 5401: two unmoved look-alikes swapped by the Hungarian).
+    An object found in its old place (`in_place_matches`) keeps its id however few of its votes it has, if any:
+    a look-alike elsewhere can take most of its votes (fresh scene 5401: two unmoved look-alikes swapped by the
+    Hungarian).
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
     object, the one whose cloud fits it better takes it."""
     in_place = in_place_matches(state, registrations, min_overlap)
