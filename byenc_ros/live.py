@@ -69,10 +69,11 @@ class FrameCounts:
 
 class FrameLedger:
     """Distinct frame stamps (within the slop) seen on any frame topic, and the frames mapped. Frames of which
-    nothing arrived are the gaps in the sequence: steps of several frame periods, the period being a low
-    percentile of the steps (robust to jitter and to losing many frames)."""
+    nothing arrived are the gaps in the sequence: steps of several frame periods. The period is the median of the
+    single-period steps, those below 1.5 times the shortest (robust to jitter and to losing most frames, as long
+    as two consecutive frames arrived once)."""
 
-    PERIOD_PERCENTILE = 25
+    SINGLE_STEP_RATIO = 1.5
 
     def __init__(self, slop_ns: int):
         self.slop_ns = int(slop_ns)
@@ -95,7 +96,7 @@ class FrameLedger:
         missing = 0
         if len(self._stamps) >= 3:
             steps = np.diff(np.asarray(self._stamps, dtype=np.int64))
-            period = float(np.percentile(steps, self.PERIOD_PERCENTILE))
+            period = float(np.median(steps[steps < self.SINGLE_STEP_RATIO * steps.min()]))
             missing = int(np.maximum(np.rint(steps / period) - 1, 0).sum())
         return FrameCounts(len(self._stamps), self.mapped, missing)
 

@@ -54,19 +54,24 @@ def test_throttle_holds_back_repeats_of_a_kind_and_counts_them():
     assert problem_kind("frame 12: norm 1.25e-3 at -4") == "frame #: norm # at #"
 
 
-def test_the_frame_ledger_counts_frames_seen_once_and_the_gaps_where_nothing_arrived():
+@pytest.mark.parametrize("lost", [{5, 6, 7, 20, 33},
+                                  # most lost, and a quarter of the steps not single ones (the case of a 100x replay)
+                                  set(range(50)) - {0, 1, 4, 5, 9, 12, 16, 17, 21, 25, 30, 34, 39, 43, 49}],
+                         ids=["a few lost", "most lost"])
+def test_the_frame_ledger_counts_frames_seen_once_and_the_gaps_where_nothing_arrived(lost: set[int]):
     ledger = FrameLedger(slop_ns=20_000_000)
     period = 100_000_000
     rng = np.random.default_rng(4)
-    lost = {5, 6, 7, 20, 33}  # nothing of these frames arrived
-    for frame in range(50):
+    for frame in range(50):  # nothing of the lost frames arrived
         if frame in lost:
             continue
         for _ in range(5):  # five topics, stamps jittered within the slop
             ledger.see(1_000_000_000 + frame * period + int(rng.integers(-5_000_000, 5_000_000)))
         ledger.mapped += frame % 10 != 0  # some frames were seen but not mapped
     counts = ledger.counts()
-    assert counts == FrameCounts(seen=45, mapped=45 - 4, missing=5) and counts.expected == 50
+    seen = 50 - len(lost)
+    mapped = sum(frame % 10 != 0 for frame in range(50) if frame not in lost)
+    assert counts == FrameCounts(seen=seen, mapped=mapped, missing=len(lost)) and counts.expected == 50
     assert parse_frame_counts(json.dumps(frame_counts_payload(counts, 1_000_000_000))) == counts
 
 
