@@ -21,27 +21,17 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmark_open_world import prepare_scene  # noqa: E402
+from benchmark_open_world import METHODS, SceneRun, prepare_scene  # noqa: E402
 
-from byenc_ros.bag_io import TrialReader  # noqa: E402
-from byenc_ros.evaluation import SuccessReport, load_gt, success, success_table  # noqa: E402
-from byenc_ros.novelty import calibrate_novelty  # noqa: E402
-from byenc_ros.offline import assign, associate_trial, trial_registrations  # noqa: E402
-from byenc_ros.scene_model import SceneModel  # noqa: E402
+from byenc_ros.evaluation import SuccessReport, success, success_table  # noqa: E402
 
-METHODS = ("bye-majority", "bye", "bye+appearance")
 KINDS = ("near_duplicate_part", "near_duplicate_scale")
 
 
 def evaluate_scene(scene: Path) -> list[SuccessReport]:
     """Success of each method on one scene, as `evaluate --gt` scores it (open world)."""
-    model = SceneModel.load(scene / "model", "cpu")
-    trial = associate_trial(model, TrialReader(scene / "new"))
-    novelty = calibrate_novelty(model.bank)
-    registrations = trial_registrations(trial, model.reference_clouds)
-    gt = load_gt(scene / "gt.json")
-    return [success(gt, assign(method, trial, model.reference_clouds, novelty=novelty, registrations=registrations),
-                    method) for method in METHODS]
+    scene_run = SceneRun.load(scene)
+    return [success(scene_run.gt, scene_run.assignment(method), method) for method in METHODS]
 
 
 def cell(report: SuccessReport, tag: str | None = None) -> str:

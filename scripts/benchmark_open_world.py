@@ -15,11 +15,13 @@ import argparse
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from byenc_ros.association import Assignment  # noqa: E402
 from byenc_ros.bag_io import TrialReader  # noqa: E402
 from byenc_ros.evaluation import (  # noqa: E402
     OpenWorldReport,
@@ -30,8 +32,15 @@ from byenc_ros.evaluation import (  # noqa: E402
     success,
     success_table,
 )
-from byenc_ros.novelty import calibrate_novelty  # noqa: E402
-from byenc_ros.offline import assign, associate_trial, trial_changes, trial_registrations  # noqa: E402
+from byenc_ros.novelty import NoveltyThreshold, calibrate_novelty  # noqa: E402
+from byenc_ros.offline import (  # noqa: E402
+    TrialAssociation,
+    assign,
+    associate_trial,
+    trial_changes,
+    trial_registrations,
+)
+from byenc_ros.open_world import PairRegistrations  # noqa: E402
 from byenc_ros.scene_model import SceneModel  # noqa: E402
 
 METHODS = ("bye-majority", "bye", "bye+appearance")
@@ -50,23 +59,45 @@ def prepare_scene(scene: Path, seed: int, simulate_args: list[str]) -> None:
             "--no-progress")
 
 
+@dataclass
+class SceneRun:
+    """What every evaluation of a scene starts from: its model, gt, the new trial's votes, the novelty threshold
+    calibrated on the bank, and the registrations of the candidate pairs."""
+
+    model: SceneModel
+    gt: dict
+    trial: TrialAssociation
+    novelty: NoveltyThreshold | None
+    registrations: PairRegistrations
+
+    @classmethod
+    def load(cls, scene: Path) -> SceneRun:
+        model = SceneModel.load(scene / "model", "cpu")
+        trial = associate_trial(model, TrialReader(scene / "new"))
+        return cls(model, load_gt(scene / "gt.json"), trial, calibrate_novelty(model.bank),
+                   trial_registrations(trial, model.reference_clouds))
+
+    def assignment(self, method: str, open_world: bool = True) -> Assignment:
+        """The method's assignment as `evaluate` makes it; closed world: no novelty, no geometric check (the
+        paper's)."""
+        if not open_world:
+            return assign(method, self.trial, self.model.reference_clouds)
+        return assign(method, self.trial, self.model.reference_clouds, novelty=self.novelty,
+                      registrations=self.registrations)
+
+
 def evaluate_scene(scene: Path) -> tuple[list[SuccessReport], list[OpenWorldReport], float]:
     """Success (open and closed world) and open-world reports of one scene's model; seconds of evaluation."""
     started = time.perf_counter()
-    model = SceneModel.load(scene / "model", "cpu")
-    gt = load_gt(scene / "gt.json")
-    trial = associate_trial(model, TrialReader(scene / "new"))
-    novelty = calibrate_novelty(model.bank)
+    scene_run = SceneRun.load(scene)
     successes, open_world = [], []
-    registrations = trial_registrations(trial, model.reference_clouds)
     for method in METHODS:
         for world in ("open", "closed"):
-            assignment = (assign(method, trial, model.reference_clouds, novelty=novelty, registrations=registrations)
-                          if world == "open" else assign(method, trial, model.reference_clouds))
-            successes.append(success(gt, assignment, f"{method} {world}"))
+            assignment = scene_run.assignment(method, open_world=world == "open")
+            successes.append(success(scene_run.gt, assignment, f"{method} {world}"))
             if world == "open":
-                changes = trial_changes(trial, assignment, registrations)
-                open_world.append(open_world_scores(gt, assignment, changes, method))
+                changes = trial_changes(scene_run.trial, assignment, scene_run.registrations)
+                open_world.append(open_world_scores(scene_run.gt, assignment, changes, method))
     return successes, open_world, time.perf_counter() - started
 
 

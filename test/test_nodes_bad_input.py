@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import signal
 import subprocess
 import time
 from collections.abc import Callable, Iterator
@@ -224,6 +225,21 @@ def test_warnings_are_throttled_per_kind(mapper: MapperHarness):
     mapper.expect_good_frame_processed()  # processed in order, so all three bad frames were handled
     new = [w for w in mapper.warnings()[before:] if "camera_info is 10x48" in w]
     assert len(new) == 1, mapper.warnings()[before:]
+
+
+def test_sigterm_shuts_a_node_down_as_ctrl_c_does(probe: Probe, ros_env: dict[str, str], tmp_path: Path):
+    """What a supervisor sends (systemd, the pipeline whose parent died): exit 0 after the node's own clean-up,
+    which says what it mapped."""
+    process = NodeProcess(python_module("byenc_ros.nodes.mapper_node", *QUIET_PARAMETERS, "-r", "__ns:=/terminated"),
+                          ros_env, tmp_path / "mapper.log")
+    try:
+        probe.wait_until(lambda: probe.node.count_publishers("/terminated/byenc/observations"), TIMEOUT_S,
+                         f"the terminated mapper's observations publisher\n{process.log()}")
+        process.process.send_signal(signal.SIGTERM)
+        assert process.wait(TIMEOUT_S) == 0, process.log()
+        assert "/terminated/mapper: 0 frames mapped" in process.log()
+    finally:
+        stop_all([process])
 
 
 # ---------------------------------------------------------------- encoder and association

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import array
 import os
+import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -16,6 +17,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter as RclpyParameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 
 from byenc_ros.live import WarningThrottle
 from byenc_ros.resources import resource_path
@@ -145,16 +147,34 @@ class ProblemLog:
 
 
 # The executor wakes at least this often. With executor.spin() (an unbounded wait), an encoder at rest after a
-# trial now and then did not stop on Ctrl-C: its main thread stayed in rcl_wait and rclpy's signal thread never
-# woke it (3 of 6 full test runs). Waking up lets a pending KeyboardInterrupt or a shut-down context end the loop.
+# trial now and then did not stop on Ctrl-C: its main thread stayed in rcl_wait (3 of 6 full test runs). Waking
+# up lets a stop request or a shut-down context end the loop.
 WAKE_PERIOD_S = 0.25
 SHUTDOWN_WAIT_S = 5.0  # for callbacks still running when the loop ends
 
 
+class StopRequest:
+    """The signal handler for SIGINT and SIGTERM: it notes the signal, and the main loop ends between callbacks.
+
+    Not rclpy's signal handlers, which shut the context down from a thread of their own: a node destroyed while
+    that thread was still in rcl_shutdown died of a segmentation fault (1 in 33 Ctrl-C of a mapper, in rclpy's
+    destroy_node). Nor a KeyboardInterrupt raised in the handler: raised while rclpy converted a message, it came
+    out of spin_once as a RuntimeError (1 in 80)."""
+
+    def __init__(self) -> None:
+        self.signal: int | None = None
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._note)
+
+    def _note(self, signum: int, frame: object) -> None:
+        self.signal = signum
+
+
 def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None = None) -> int:
-    """Create the nodes, spin until Ctrl-C or shutdown, clean up; 1 when a node cannot start."""
+    """Create the nodes, spin until Ctrl-C, SIGTERM or shutdown, clean up; 1 when a node cannot start."""
+    stop = StopRequest()
     use_fastdds_profile()
-    rclpy.init(args=args)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     nodes: list[Node] = []
     executor: SingleThreadedExecutor | None = None
     try:
@@ -163,9 +183,9 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
         executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
-        while executor.context.ok():  # not executor.spin(): see WAKE_PERIOD_S
+        while executor.context.ok() and stop.signal is None:  # not executor.spin(): see WAKE_PERIOD_S
             executor.spin_once(timeout_sec=WAKE_PERIOD_S)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except ExternalShutdownException:
         pass
     except StartupError as error:
         rclpy.logging.get_logger("byenc_ros").fatal(str(error))
