@@ -26,6 +26,9 @@ CHECKPOINT_NAME = "encoder.pt"  # file name of the encoder checkpoint in a model
 ModuleT = TypeVar("ModuleT", bound=nn.Module)
 
 
+OPTIONAL_FIELDS = ("subsample_factor",)  # added after checkpoints were written: their defaults say what those did
+
+
 class CheckpointError(RuntimeError):
     """A checkpoint file that is missing, unreadable or does not hold the expected encoder."""
 
@@ -49,6 +52,8 @@ class EncoderCheckpoint:
 
     iteration / val_loss: the training iteration the weights come from and their validation loss.
     l2_normalize: whether embeddings are L2-normalised before they go into the memory bank.
+    subsample_factor: `preprocess_points`' thinning of large clouds; 0 (the paper's sampling) for checkpoints
+    written before it existed, which were trained without it.
     """
 
     arch: str
@@ -61,6 +66,7 @@ class EncoderCheckpoint:
     iteration: int
     val_loss: float
     train_config: dict[str, Any] = field(default_factory=dict)
+    subsample_factor: int = 0
 
     @classmethod
     def from_modules(
@@ -95,10 +101,10 @@ class EncoderCheckpoint:
                 f"{path}: not a byenc_ros encoder checkpoint "
                 f"(format {found!r}, expected {CHECKPOINT_FORMAT!r})"
             )
-        missing = [f.name for f in fields(cls) if f.name not in payload]
+        missing = [f.name for f in fields(cls) if f.name not in payload and f.name not in OPTIONAL_FIELDS]
         if missing:
             raise CheckpointError(f"{path}: checkpoint lacks the fields {missing}")
-        checkpoint = cls(**{f.name: payload[f.name] for f in fields(cls)})
+        checkpoint = cls(**{f.name: payload[f.name] for f in fields(cls) if f.name in payload})
         if expected_arch is not None and checkpoint.arch != expected_arch:
             raise CheckpointError(f"{path}: holds a {checkpoint.arch!r} encoder, expected {expected_arch!r}")
         try:
@@ -134,13 +140,15 @@ class EmbeddingModel:
     """
 
     def __init__(
-        self, encoder: nn.Module, num_points: int, voxel_size: float, l2_normalize: bool, device: str = "auto"
+        self, encoder: nn.Module, num_points: int, voxel_size: float, l2_normalize: bool, device: str = "auto",
+        subsample_factor: int = 0,
     ) -> None:
         reuse_freed_memory()
         self.device = resolve_device(device)
         self.encoder = fold_batchnorm(encoder.to(self.device).eval())
         self.num_points = num_points
         self.voxel_size = voxel_size
+        self.subsample_factor = subsample_factor
         self.l2_normalize = l2_normalize
         self.embed_dim: int = encoder.embed_dim
 
@@ -155,6 +163,7 @@ class EmbeddingModel:
             checkpoint.voxel_size,
             checkpoint.l2_normalize,
             device,
+            checkpoint.subsample_factor,
         )
 
     def embed(self, points_list: Sequence[np.ndarray], batch_size: int = 64) -> np.ndarray:
@@ -163,7 +172,7 @@ class EmbeddingModel:
         with torch.inference_mode():
             for start in range(0, len(points_list), batch_size):
                 batch = preprocess_batch(
-                    points_list[start : start + batch_size], self.num_points, self.voxel_size
+                    points_list[start : start + batch_size], self.num_points, self.voxel_size, self.subsample_factor
                 )
                 embeddings = self.encoder(torch.from_numpy(batch).to(self.device))
                 if self.l2_normalize:

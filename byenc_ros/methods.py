@@ -18,6 +18,10 @@ from byenc_ros.scores import PROVIDERS, ScoreProvider, ScoreProviderError, make_
 
 METHODS = ("bye", "bye-majority", *(f"bye+{name}" for name in PROVIDERS), *PROVIDERS)
 DEFAULT_METHOD = "bye+appearance"
+DEFAULT_WEIGHT = 0.15
+"""w of bye+<provider>: A = A_BYE + w A_other. The paper's CLIP fusion is the plain sum (w = 1); with the appearance
+provider, on 71 scenes (1415 objects) w = 0.15 gave 1386 right, w = 1 1379 and `bye` alone 1384, and on 15 fresh
+scenes (263 objects) w = 0.15 gave what `bye` did where w = 1 lost 2 objects (README, Measured)."""
 MIN_CLOUD_POINTS = 20  # instance clouds with fewer points are not scored by a provider
 
 
@@ -77,7 +81,7 @@ def majority_assignment(state: AssociationState, novel: frozenset[int] = frozens
 
 
 def method_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None,
-                      weight: float = 1.0, novel: frozenset[int] = frozenset(),
+                      weight: float = DEFAULT_WEIGHT, novel: frozenset[int] = frozenset(),
                       excluded: Collection[tuple[int, int]] = (), shares: ScoreMatrix | None = None) -> Assignment:
     """The assignment of a method from the vote tallies and, for a provider method, A_other (None: not yet
     scored, the votes alone decide). New instances in `novel` (byenc_ros.open_world.novel_ids) take their

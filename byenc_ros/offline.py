@@ -17,7 +17,7 @@ from byenc_ros.bank import DEFAULT_K
 from byenc_ros.conversions import ns_to_stamp
 from byenc_ros.frames import Frame
 from byenc_ros.mapping import InstanceMap, MapConfig
-from byenc_ros.methods import method_assignment, method_provider, parse_method, provider_scores
+from byenc_ros.methods import DEFAULT_WEIGHT, method_assignment, method_provider, parse_method, provider_scores
 from byenc_ros.novelty import NoveltyThreshold
 from byenc_ros.open_world import (
     DEFAULT_MOVED_THRESHOLD_M,
@@ -69,7 +69,7 @@ def assign(
     method: str,
     trial: TrialAssociation,
     reference_clouds: dict[int, np.ndarray],
-    weight: float = 1.0,
+    weight: float = DEFAULT_WEIGHT,
     clip_checkpoint: str | os.PathLike[str] | None = None,
     novelty: NoveltyThreshold | None = None,
     registrations: PairRegistrations | None = None,

@@ -1,8 +1,10 @@
 """Encoder input preparation (paper Sec. IV-C): fixed-size sampling and contrastive augmentation.
 
 The same `preprocess_points` serves training, the memory bank and live inference. Preprocess each
-observation once (open3d voxel + farthest point sampling cost 1-4 ms per cloud on this CPU) and augment
-the cached, fixed-size batches in torch every iteration.
+observation once and augment the cached, fixed-size batches in torch every iteration. Thinning a large mask
+to 2 x num_points points before the voxel grid and farthest point sampling (the default subsample_factor of
+TrainConfig) took the preprocessing of 2000-8000-point views from 1.0-1.2 to 0.3-0.6 ms per cloud (256 points),
+with the same `bye` success over 15 fresh scenes retrained both ways (README, Measured).
 """
 
 from __future__ import annotations
@@ -15,13 +17,18 @@ import open3d as o3d
 import torch
 
 
-def preprocess_points(points: np.ndarray, num_points: int = 1024, voxel_size: float = 0.01) -> np.ndarray:
+def preprocess_points(
+    points: np.ndarray, num_points: int = 1024, voxel_size: float = 0.01, subsample_factor: int = 0
+) -> np.ndarray:
     """One (N, 6) XYZ+RGB observation -> (num_points, 6) float32 encoder input.
 
-    Above num_points: open3d voxel downsampling at voxel_size (colours averaged), then open3d farthest
-    point sampling to num_points if still larger. Fewer points: padded by deterministic resampling with
-    replacement (the points repeated in order), so that batches are fixed-size; repeated points do not
-    change a max-pooled feature. XYZ are re-centred on the mean of the distinct kept points.
+    Above num_points: with subsample_factor > 0, a cloud of more than subsample_factor x num_points points is
+    first thinned to that many, evenly spaced in its given order (a mask's pixels come in raster order, so this
+    is a regular subsample of its pixels); then open3d voxel downsampling at voxel_size (colours averaged), and
+    open3d farthest point sampling to num_points if still larger (the paper's rule is subsample_factor 0).
+    Fewer points: padded by deterministic resampling with replacement (the points repeated in order), so that
+    batches are fixed-size; repeated points do not change a max-pooled feature. XYZ are re-centred on the mean
+    of the distinct kept points.
     Non-finite rows are dropped; a cloud with no finite point raises ValueError.
     """
     pts = np.asarray(points, dtype=np.float32)
@@ -32,6 +39,9 @@ def preprocess_points(points: np.ndarray, num_points: int = 1024, voxel_size: fl
     if len(pts) == 0:
         raise ValueError("point cloud has no finite points")
     if len(pts) > num_points:
+        pool = subsample_factor * num_points
+        if 0 < pool < len(pts):
+            pts = pts[np.arange(pool) * len(pts) // pool]
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[:, :3].astype(np.float64)))
         cloud.colors = o3d.utility.Vector3dVector(pts[:, 3:].astype(np.float64))
         cloud = cloud.voxel_down_sample(voxel_size)
@@ -48,12 +58,12 @@ def preprocess_points(points: np.ndarray, num_points: int = 1024, voxel_size: fl
 
 
 def preprocess_batch(
-    points_list: Sequence[np.ndarray], num_points: int = 1024, voxel_size: float = 0.01
+    points_list: Sequence[np.ndarray], num_points: int = 1024, voxel_size: float = 0.01, subsample_factor: int = 0
 ) -> np.ndarray:
     """`preprocess_points` on every cloud -> (B, num_points, 6) float32."""
     if len(points_list) == 0:
         return np.zeros((0, num_points, 6), dtype=np.float32)
-    return np.stack([preprocess_points(p, num_points, voxel_size) for p in points_list])
+    return np.stack([preprocess_points(p, num_points, voxel_size, subsample_factor) for p in points_list])
 
 
 def _axis_rotations(angles: torch.Tensor, axis: int) -> torch.Tensor:

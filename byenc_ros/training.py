@@ -39,6 +39,8 @@ class TrainConfig:
     """Training settings; the defaults are the fast CPU schedule (config/train_default.yaml).
 
     encoder: keyword arguments of the backbone constructor (layer sizes; empty = the paper's).
+    subsample_factor: clouds above subsample_factor x num_points points are evenly thinned to that many
+    before the voxel grid and farthest point sampling (`preprocess_points`; 0 = the paper's sampling).
     epochs / max_iterations: training stops at whichever comes first (None = no iteration cap).
     val_every: iterations between validations; patience: validations without improvement before
     stopping early (None = never). bn_calibration_batches: training batches that re-estimate the
@@ -50,6 +52,7 @@ class TrainConfig:
     encoder: dict[str, Any] = field(default_factory=dict)
     num_points: int = 256
     voxel_size: float = 0.01
+    subsample_factor: int = 2
     batch_size: int = 64
     lr: float = 0.003
     temperature: float = 0.1
@@ -297,7 +300,8 @@ def _train(
     train_idx, val_idx = split_train_val(labels, config.val_fraction, config.seed)
     if len(val_idx) == 0:
         raise ValueError(f"val_fraction {config.val_fraction} leaves no validation observations")
-    inputs = torch.from_numpy(preprocess_batch(points_list, config.num_points, config.voxel_size)).to(device)
+    inputs = preprocess_batch(points_list, config.num_points, config.voxel_size, config.subsample_factor)
+    inputs = torch.from_numpy(inputs).to(device)
     preprocess_s = time.perf_counter() - start
     labels_t = torch.from_numpy(labels).to(device)
 
@@ -347,6 +351,7 @@ def _train(
                         head,
                         num_points=config.num_points,
                         voxel_size=config.voxel_size,
+                        subsample_factor=config.subsample_factor,
                         l2_normalize=config.l2_normalize_embeddings,
                         iteration=iteration,
                         val_loss=val_loss,

@@ -90,8 +90,8 @@
     model_dir: ""
     # bye (Hungarian on vote shares), bye-majority (majority vote), bye+<provider> (A = A_BYE + weight * A_other with A_other from the fused instance clouds) or <provider> alone (one of: bye, bye-majority, bye+appearance, bye+clip, appearance, clip)
     method: "bye+appearance"
-    # w in A = A_BYE + w * A_other (range [0.0, 1000.0])
-    weight: 1.0
+    # w in A = A_BYE + w * A_other (1 = the paper's plain sum) (range [0.0, 1000.0])
+    weight: 0.15
     # open_clip weights on disk, for the clip methods
     clip_weights: ""
     # input: per-frame votes (JSON)

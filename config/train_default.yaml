@@ -4,6 +4,7 @@ arch: pointnet            # pointnet | dgcnn
 encoder: {}               # backbone constructor kwargs (layer sizes); {} = the paper's sizes
 num_points: 256           # points per observation after voxel 1 cm + farthest point sampling
 voxel_size: 0.01          # metres
+subsample_factor: 2       # masks above 2 x num_points points first thinned to that many, evenly (0 = the paper's)
 batch_size: 64            # anchors per iteration; each gets one positive -> 128 clouds
 lr: 0.003                 # Adam
 temperature: 0.1          # NT-Xent tau

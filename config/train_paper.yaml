@@ -4,6 +4,7 @@ arch: pointnet
 encoder: {}
 num_points: 1024
 voxel_size: 0.01
+subsample_factor: 0         # the paper's sampling: voxel grid + farthest point sampling of the whole mask
 batch_size: 64
 lr: 0.003
 temperature: 0.1

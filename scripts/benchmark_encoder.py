@@ -34,6 +34,7 @@ from byenc_ros.bank import MemoryBank  # noqa: E402
 from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
 from byenc_ros.encoders import build_encoder  # noqa: E402
 from byenc_ros.preprocess import preprocess_batch  # noqa: E402
+from byenc_ros.training import TrainConfig  # noqa: E402
 
 
 def time_per_sample(function, clouds: list[np.ndarray], batch: int, repeats: int) -> float:
@@ -58,6 +59,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=3, help="passes over the 64 clouds")
     parser.add_argument("--threads", type=int, default=len(os.sched_getaffinity(0)))
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--subsample-factor", type=int, default=TrainConfig().subsample_factor,
+                        help="preprocess_points' thinning of large clouds (0 = the paper's sampling)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -65,7 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [len(c) for c in clouds]
     print(
         f"{len(clouds)} clouds of {min(sizes)}-{max(sizes)} points (mean {np.mean(sizes):.0f}); "
-        f"device {args.device}, {args.threads} threads, load {os.getloadavg()[0]:.2f}"
+        f"device {args.device}, {args.threads} threads, subsample factor {args.subsample_factor}, "
+        f"load {os.getloadavg()[0]:.2f}"
     )
     gflops = matmul_gflops()
     print(f"float32 2048x2048 matmul: {gflops:.0f} GFLOP/s")
@@ -77,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     for arch in args.archs:
         for num_points in args.num_points:
-            model = EmbeddingModel(build_encoder(arch), num_points, 0.01, True, args.device)
+            model = EmbeddingModel(build_encoder(arch), num_points, 0.01, True, args.device, args.subsample_factor)
             floor = forward_mflop(arch, num_points) / gflops
             for batch in args.batches:
                 total = time_per_sample(
@@ -87,7 +91,8 @@ def main(argv: list[str] | None = None) -> int:
                     lambda c, b=batch, f=model.embed: f(c, batch_size=b), clouds, batch, args.repeats
                 )
                 prep = time_per_sample(
-                    lambda c, n=num_points: preprocess_batch(c, n), clouds, batch, args.repeats
+                    lambda c, n=num_points: preprocess_batch(c, n, 0.01, args.subsample_factor), clouds, batch,
+                    args.repeats,
                 )
                 print(
                     f"{arch:<9} {num_points:>6} {batch:>5} {prep:>11.2f} {embedded - prep:>8.2f} "

@@ -54,6 +54,24 @@ def test_preprocess_voxelises_dense_clouds_to_one_point_per_centimetre_voxel():
     assert 8 <= len(np.unique(out, axis=0)) <= 27
 
 
+def test_preprocess_thins_large_clouds_evenly_before_voxel_and_farthest_point_sampling():
+    # 20000 points 2 cm apart (one per voxel); the 512 evenly spaced ones red, the rest blue
+    rows, cols = np.divmod(np.arange(20000), 200)
+    xyz = np.stack([cols * 0.02, rows * 0.02, np.zeros(20000)], axis=1)
+    rgb = np.tile([0.0, 0.0, 1.0], (20000, 1))
+    rgb[np.arange(512) * 20000 // 512] = [1.0, 0.0, 0.0]
+    cloud = np.hstack([xyz, rgb]).astype(np.float32)
+    thinned = preprocess_points(cloud, num_points=256, subsample_factor=2)
+    assert thinned.shape == (256, 6) and len(np.unique(thinned, axis=0)) == 256
+    assert (thinned[:, 3:] == [1.0, 0.0, 0.0]).all()
+    assert (np.ptp(thinned[:, :3], axis=0)[:2] > 0.9 * np.ptp(xyz, axis=0)[:2]).all()  # still spread out
+    whole = preprocess_points(cloud, num_points=256)  # the paper's rule samples the whole cloud
+    assert (whole[:, 5] == 1.0).mean() > 0.9
+    # at most subsample_factor x num_points points: nothing is thinned
+    np.testing.assert_array_equal(preprocess_points(cloud[:500], 256, subsample_factor=2),
+                                  preprocess_points(cloud[:500], 256))
+
+
 def test_preprocess_pads_small_clouds_by_repeating_their_points():
     cloud = random_cloud(50, seed=2)
     out = preprocess_points(cloud, num_points=128)
@@ -258,6 +276,22 @@ def test_checkpoint_round_trip_and_embedding_model(tmp_path: Path):
     np.testing.assert_allclose(embeddings, torch.nn.functional.normalize(direct).numpy(), atol=1e-5)
     np.testing.assert_allclose(model.embed(clouds[:1]), embeddings[:1], atol=1e-5)
     assert model.embed([]).shape == (0, 128)
+
+
+def test_checkpoint_keeps_its_sampling_and_older_checkpoints_sample_as_the_paper(tmp_path: Path):
+    checkpoint = make_checkpoint("pointnet")
+    checkpoint.subsample_factor = 2
+    checkpoint.save(tmp_path / "new.pt")
+    assert EmbeddingModel.load(tmp_path / "new.pt", device="cpu").subsample_factor == 2
+    payload = torch.load(tmp_path / "new.pt", weights_only=True)
+    del payload["subsample_factor"]  # as written before the field existed
+    torch.save(payload, tmp_path / "old.pt")
+    old = EmbeddingModel.load(tmp_path / "old.pt", device="cpu")
+    assert old.subsample_factor == 0
+    cloud = random_cloud(3000, seed=4)
+    with torch.inference_mode():
+        paper = old.encoder(torch.from_numpy(preprocess_batch([cloud], 64)))
+    np.testing.assert_allclose(old.embed([cloud]), torch.nn.functional.normalize(paper).numpy(), atol=1e-5)
 
 
 def test_bad_checkpoints_raise_checkpoint_error_naming_file_and_problem(tmp_path: Path):

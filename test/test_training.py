@@ -80,7 +80,7 @@ def test_shipped_configs_load_and_unknown_keys_are_rejected(tmp_path: Path):
     assert default == TrainConfig()
     paper = TrainConfig.from_yaml(CONFIG_DIR / "train_paper.yaml")
     assert (paper.num_points, paper.epochs, paper.max_iterations, paper.val_every) == (1024, 300, None, 300)
-    assert (paper.batch_size, paper.lr) == (64, 0.003)
+    assert (paper.batch_size, paper.lr, paper.subsample_factor) == (64, 0.003, 0)
     bad = tmp_path / "bad.yaml"
     bad.write_text("num_points: 64\nlearning_rate: 0.1\n")
     with pytest.raises(ValueError, match="bad.yaml: unknown training config keys \\['learning_rate'\\]"):
@@ -124,7 +124,7 @@ def test_the_kept_checkpoint_is_the_lowest_validation_one(scene, trained):
     assert checkpoint.iteration == result.best_iteration == int(best["iteration"])
     assert checkpoint.val_loss == pytest.approx(best["val_loss"], abs=1e-6)
     # the stored weights reproduce that validation loss
-    inputs = torch.from_numpy(preprocess_batch(points, config.num_points, config.voxel_size))
+    inputs = torch.from_numpy(preprocess_batch(points, config.num_points, config.voxel_size, config.subsample_factor))
     _, val_idx = split_train_val(labels, config.val_fraction, config.seed)
     recomputed = validation_loss(
         checkpoint.build_encoder(),

@@ -23,7 +23,7 @@ from byenc_ros.evaluation import (
     success,
     success_table,
 )
-from byenc_ros.methods import DEFAULT_METHOD, METHODS
+from byenc_ros.methods import DEFAULT_METHOD, DEFAULT_WEIGHT, METHODS
 from byenc_ros.novelty import calibrate_novelty
 from byenc_ros.offline import assign, associate_trial, trial_changes, trial_payload, trial_registrations
 from byenc_ros.open_world import DEFAULT_MOVED_THRESHOLD_M
@@ -46,7 +46,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--methods", nargs="+", choices=METHODS, default=list(GT_METHODS),
                         help="methods compared with --gt")
     parser.add_argument("--k", type=int, default=10, help="neighbours per observation (default 10)")
-    parser.add_argument("--weight", type=float, default=1.0, help="w in A = A_BYE + w * A_other (default 1)")
+    parser.add_argument("--weight", type=float, default=DEFAULT_WEIGHT,
+                        help=f"w in A = A_BYE + w * A_other (default {DEFAULT_WEIGHT}; 1 = the paper's plain sum)")
     parser.add_argument("--clip-weights", type=Path, help="open_clip weights on disk for the clip methods")
     parser.add_argument("--chart", type=Path, help="success bar chart PNG (default next to --output or ./)")
     parser.add_argument("--report", type=Path, help="write success rates as JSON")

@@ -30,6 +30,7 @@ from byenc_ros.journal import VotesJournal, model_key
 from byenc_ros.live import FrameCounts, LatestOnlyWorker
 from byenc_ros.methods import (
     DEFAULT_METHOD,
+    DEFAULT_WEIGHT,
     METHODS,
     method_assignment,
     method_provider,
@@ -89,7 +90,8 @@ PARAMETERS: ParameterTable = {
     "method": ParameterSpec(DEFAULT_METHOD, "bye (Hungarian on vote shares), bye-majority (majority vote), "
                                             "bye+<provider> (A = A_BYE + weight * A_other with A_other from the fused "
                                             "instance clouds) or <provider> alone", choices=METHODS),
-    "weight": ParameterSpec(1.0, "w in A = A_BYE + w * A_other", (0.0, 1000.0)),
+    "weight": ParameterSpec(DEFAULT_WEIGHT, "w in A = A_BYE + w * A_other (1 = the paper's plain sum)",
+                            (0.0, 1000.0)),
     "clip_weights": ParameterSpec("", "open_clip weights on disk, for the clip methods"),
     "votes_topic": ParameterSpec(VOTES_TOPIC, "input: per-frame votes (JSON)"),
     "instance_map_topic": ParameterSpec(INSTANCES_TOPIC, "input: fused instance clouds of the new trial (world "
