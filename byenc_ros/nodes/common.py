@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import array
+import gc
 import os
 import signal
 import time
@@ -197,5 +198,8 @@ def spin_nodes(factories: Sequence[Callable[[], Node]], args: list[str] | None =
             executor.shutdown(timeout_sec=SHUTDOWN_WAIT_S)
         for node in nodes:
             node.destroy_node()
+        # a node whose constructor raised StartupError lives on in reference cycles: free its handles now, while
+        # the context is up, not in interpreter teardown (a CI run once hung there for 120 s after the message)
+        gc.collect()
         rclpy.try_shutdown()
     return 0
