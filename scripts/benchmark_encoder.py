@@ -91,8 +91,8 @@ def main(argv: list[str] | None = None) -> int:
                     lambda c, b=batch, f=model.embed: f(c, batch_size=b), clouds, batch, args.repeats
                 )
                 prep = time_per_sample(
-                    lambda c, n=num_points: preprocess_batch(c, n, 0.01, args.subsample_factor), clouds, batch,
-                    args.repeats,
+                    lambda c, m=model: preprocess_batch(c, m.num_points, m.voxel_size, m.subsample_factor),
+                    clouds, batch, args.repeats,
                 )
                 print(
                     f"{arch:<9} {num_points:>6} {batch:>5} {prep:>11.2f} {embedded - prep:>8.2f} "
