@@ -440,7 +440,7 @@ def test_a_fresh_association_node_does_not_count_votes_published_before_it_start
         stop_all([process])
 
 
-@pytest.mark.parametrize("module, parameters, text", [
+CANNOT_START = [
     ("encoder_node", [], "encoder: parameter model_dir is not set"),
     ("encoder_node", ["model_dir:=/nonexistent/model"], "encoder: cannot load model_dir /nonexistent/model"),
     ("association_node", ["model_dir:=MODEL", "method:=bye+nothing"], "method 'bye+nothing' is not one of bye,"),
@@ -455,13 +455,25 @@ def test_a_fresh_association_node_does_not_count_votes_published_before_it_start
      "mapper: parameter camera_in_base: camera_in_base quaternion is not unit length (norm 2.0000)"),
     ("association_node", ["model_dir:=MODEL", "method:=bye+clip", "clip_weights:=/nonexistent/clip.bin"],
      "CLIP checkpoint /nonexistent/clip.bin does not exist"),
-])
-def test_a_node_that_cannot_start_says_why_and_exits_1(module: str, parameters: list[str], text: str,
-                                                       model_dir: Path, ros_env: dict[str, str]):
-    arguments = [a for p in parameters for a in ("-p", p.replace("MODEL", str(model_dir)))]
-    result = subprocess.run(python_module(f"byenc_ros.nodes.{module}", *arguments), env=ros_env,
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 1
-    output = result.stderr + result.stdout
-    assert text in output
+]
+
+
+@pytest.fixture(scope="module")
+def cannot_start(model_dir: Path, ros_env: dict[str, str]) -> Iterator[list[subprocess.Popen]]:
+    """Every node of CANNOT_START started at once (each run is mostly interpreter and torch start-up)."""
+    processes = [subprocess.Popen(python_module(f"byenc_ros.nodes.{module}", *(
+        a for p in parameters for a in ("-p", p.replace("MODEL", str(model_dir))))), env=ros_env,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for module, parameters, _ in CANNOT_START]
+    yield processes
+    for process in processes:
+        process.kill()
+        process.communicate()
+
+
+@pytest.mark.parametrize("case", range(len(CANNOT_START)), ids=lambda case: CANNOT_START[case][2])
+def test_a_node_that_cannot_start_says_why_and_exits_1(case: int, cannot_start: list[subprocess.Popen]):
+    stdout, stderr = cannot_start[case].communicate(timeout=120)
+    assert cannot_start[case].returncode == 1
+    output = stderr + stdout
+    assert CANNOT_START[case][2] in output
     assert "Traceback" not in output and len([line for line in output.splitlines() if "FATAL" in line]) == 1, output

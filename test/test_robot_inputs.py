@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -29,13 +30,14 @@ from byenc_ros.bag_io import (
     bag_message,
     bag_topics,
     frame_messages,
+    write_trial,
 )
 from byenc_ros.cli import build_map, evaluate, trainer
 from byenc_ros.conversions import stamp_to_ns, tf_message_fields
 from byenc_ros.frame_assembly import FrameAssembler, PoseSourceConfig
 from byenc_ros.mapping import INSTANCES_NAME, load_instance_clouds
 from byenc_ros.nodes.common import latched_qos
-from byenc_ros.sim.simulator import simulate
+from byenc_ros.sim.simulator import TRIALS, simulate
 from byenc_ros.wire import clouds_from_instances, unpack_cloud
 
 FRAMES = 120  # a loop of the room at 10 Hz in 12 s: poses interpolated between transforms stay within mm
@@ -58,11 +60,16 @@ READ_OPTIONS = {
 
 @pytest.fixture(scope="module")
 def scenes(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """One scene (same seed) recorded three ways: PoseStamped + raw, tf + jpeg/png, odometry + png."""
+    """One scene recorded three ways: PoseStamped + raw (simulated), then its frames written again with tf +
+    jpeg/png and with odometry + png."""
     root = tmp_path_factory.mktemp("robot_inputs")
+    simulate(root / "pose", 11, frames=FRAMES, width=240, height=180, num_objects=10, add=0, remove=0,
+             trial_format=FORMATS["pose"])
     for name, trial_format in FORMATS.items():
-        simulate(root / name, 11, frames=FRAMES, width=240, height=180, num_objects=10, add=0, remove=0,
-                 trial_format=trial_format)
+        if name != "pose":
+            for trial in TRIALS:
+                write_trial(root / name / trial, TrialReader(root / "pose" / trial), trial_format=trial_format)
+            shutil.copy(root / "pose" / "gt.json", root / name / "gt.json")
     return {name: root / name for name in FORMATS}
 
 
