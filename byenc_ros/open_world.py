@@ -4,7 +4,8 @@
 One function, `describe_changes`, makes the report for `evaluate` and the association node alike:
 - new instances whose novelty score is above the calibrated threshold (byenc_ros.novelty) take no reference
   id: status "added" (the assignment leaves them out, see methods.method_assignment); so do those whose cloud
-  does not fit the cloud of the reference object they were matched to (`verified_assignment`);
+  does not fit the cloud of the reference object they were matched to, in shape or in colour
+  (`verified_assignment`);
 - a matched pair is registered (byenc_ros.registration): status "moved" when the motion carries the reference
   centroid farther than `moved_threshold_m`, else "unchanged";
 - an unmatched reference object is removed when the new trial looked at its old place and found it free, or
@@ -19,15 +20,22 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from byenc_ros.association import Assignment, AssociationState, ScoreMatrix
-from byenc_ros.methods import MIN_CLOUD_POINTS, Method, method_assignment
+from byenc_ros.methods import MIN_CLOUD_POINTS, Method, method_assignment, usable_clouds
 from byenc_ros.novelty import NoveltyThreshold, novelty_score
 from byenc_ros.registration import MAX_DISTANCE_M, RigidMotion, register
+from byenc_ros.scores import AppearanceScores
 from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
 
 DEFAULT_MOVED_THRESHOLD_M = 0.10
 # a match whose clouds cover each other less than this is another object (dev scenes 5102-5106, 5201-5205: true
-# pairs 0.90-1.00; added objects matched to removed ones 0.05-0.87)
+# pairs 0.90-1.00; added objects matched to removed ones 0.05-0.87; at 320x240, 0.8 kept 2 more of 275 objects
+# and lost 3 of 16 added ones to removed ids on scenes 7401-7408 and 7511-7515)
 DEFAULT_MIN_OVERLAP = 0.88
+# nor is a match whose colours agree less than this (`PairRegistrations.colour_agreement`; dev scenes 7401-7408 and
+# 7501-7503: true pairs 0.88-1.00, an added object of another colour matched to a removed one 0.18)
+DEFAULT_MIN_COLOUR = 0.5
+# the grey-world white balance of a trial's colours needs this many instance clouds (fewer: no colour check)
+MIN_GREY_WORLD_CLOUDS = 5
 # a new instance whose cloud fits a reference object's where that object stood (registered motion at most this)
 # is that object (dev scenes: unmoved objects' motion <= 1.3 cm, moved objects' >= 28 cm)
 IN_PLACE_MAX_M = 0.05
@@ -88,6 +96,7 @@ class PairRegistrations:
     def __init__(self, new_clouds: Mapping[int, np.ndarray], reference_clouds: Mapping[int, np.ndarray]):
         self.new_clouds, self.reference_clouds = new_clouds, reference_clouds
         self._motions: dict[tuple[int, int], RigidMotion | None] = {}
+        self._colours: tuple[dict[int, np.ndarray], dict[int, np.ndarray]] | None = None
 
     def motion(self, new_id: int, reference_id: int) -> RigidMotion | None:
         key = (int(new_id), int(reference_id))
@@ -97,6 +106,26 @@ class PairRegistrations:
                       and min(len(new_cloud), len(reference_cloud)) >= MIN_CLOUD_POINTS)
             self._motions[key] = register(reference_cloud, new_cloud) if usable else None
         return self._motions[key]
+
+    def colour_agreement(self, new_id: int, reference_id: int) -> float | None:
+        """Bhattacharyya coefficient of the pair's colour histograms, each trial white-balanced by its grey-world
+        estimate (the colour term of byenc_ros.scores.AppearanceScores): 1 for the same colours, near 0 for
+        others; None when a cloud is missing or small, or a trial has fewer than MIN_GREY_WORLD_CLOUDS clouds (a
+        lone red object would be balanced to grey)."""
+        if self._colours is None:
+            appearance = AppearanceScores()
+            usable = [usable_clouds(clouds) for clouds in (self.new_clouds, self.reference_clouds)]
+            self._colours = ({}, {}) if min(map(len, usable)) < MIN_GREY_WORLD_CLOUDS else tuple(
+                {i: d.colour for i, d in appearance.describe_trial(clouds).items()} for clouds in usable)
+        new, reference = self._colours[0].get(int(new_id)), self._colours[1].get(int(reference_id))
+        return None if new is None or reference is None else float(np.sqrt(new) @ np.sqrt(reference))
+
+    def misfit(self, new_id: int, reference_id: int, min_overlap: float = DEFAULT_MIN_OVERLAP,
+               min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
+        """Whether the pair's clouds show another object: they cover each other less than min_overlap (another
+        shape or size) or their colours agree less than min_colour (False when a cloud is missing or small)."""
+        motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
+        return (motion is not None and motion.overlap < min_overlap) or (colour is not None and colour < min_colour)
 
 
 def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
@@ -108,11 +137,11 @@ def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
 
 def in_place_matches(state: AssociationState, registrations: PairRegistrations,
                      min_overlap: float = DEFAULT_MIN_OVERLAP) -> dict[int, int]:
-    """New instances found standing where a reference object stood, their clouds fitting (overlap >= min_overlap,
-    registered motion <= IN_PLACE_MAX_M) and at least one of their votes for it: new id -> reference id. A
-    reference object fitted in place by two new instances, or a new instance fitting two, keeps the better
-    overlap. The vote: a moved flat jenga block landed where a flat object of another shape had stood and fitted
-    it (fresh scene 5804, overlap 0.95, 3.9 cm) with none of its 1470 votes for it; on 41 other scenes every
+    """New instances found standing where a reference object stood, their clouds fitting (no
+    `PairRegistrations.misfit`, registered motion <= IN_PLACE_MAX_M) and at least one of their votes for it: new id
+    -> reference id. A reference object fitted in place by two new instances, or a new instance fitting two, keeps
+    the better overlap. The vote: a moved flat jenga block landed where a flat object of another shape had stood and
+    fitted it (fresh scene 5804, overlap 0.95, 3.9 cm) with none of its 1470 votes for it; on 41 other scenes every
     right in-place pair had at least 5 votes."""
     centres = {r: c[:, :3].mean(axis=0) for r, c in registrations.reference_clouds.items()}
     fits = []
@@ -126,7 +155,7 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
             if reference_id not in voted or np.linalg.norm(centre - reference_centre) > 4.0 * IN_PLACE_MAX_M:
                 continue  # no vote for it, or too far (partial views shift centroids, hence 4x)
             motion = registrations.motion(new_id, reference_id)
-            if (motion is not None and motion.overlap >= min_overlap
+            if (motion is not None and not registrations.misfit(new_id, reference_id, min_overlap)
                     and motion.moved_distance(reference_centre) <= IN_PLACE_MAX_M):
                 fits.append((motion.overlap, new_id, reference_id))
     matches: dict[int, int] = {}
@@ -173,10 +202,11 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
                         novel: frozenset[int], registrations: PairRegistrations,
                         min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4) -> Assignment:
     """The method's assignment, with the geometric check of each match: a pair whose clouds do not cover each
-    other (registration overlap below min_overlap: another shape or size) may not match, and the assignment is
-    made again (the new instance may then take another reference object, or none: "added"). With a provider,
-    a pair without a single vote may not match either: a provider's score alone makes no id (an added object
-    that looks like a removed one would take its id; dev and fresh open scenes: added F1 0.89 -> 0.93).
+    other (registration overlap below min_overlap: another shape or size) or whose colours do not agree
+    (`PairRegistrations.misfit`) may not match, and the assignment is made again (the new instance may then take
+    another reference object, or none: "added"). With a provider, a pair without a single vote may not match
+    either: a provider's score alone makes no id (an added object that looks like a removed one would take its id;
+    dev and fresh open scenes: added F1 0.89 -> 0.93).
     An object found in its old place (`in_place_matches`) keeps its id however few of its votes it has, if any:
     a look-alike elsewhere can take most of its votes (fresh scene 5401: two unmoved look-alikes swapped by the
     Hungarian).
@@ -193,8 +223,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     for _ in range(rounds):
         assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits | pinned, shares)
         found = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
-                 if (motion := registrations.motion(new_id, reference_id)) is not None
-                 and motion.overlap < min_overlap}
+                 if registrations.misfit(new_id, reference_id, min_overlap)}
         if not found:
             return _with_matches(assignment, in_place)
         misfits |= found

@@ -16,7 +16,9 @@ from byenc_ros.frames import Frame
 from byenc_ros.methods import method_assignment, parse_method
 from byenc_ros.novelty import calibrate_novelty, novelty_score
 from byenc_ros.open_world import (
+    DEFAULT_MIN_COLOUR,
     DEFAULT_MIN_OVERLAP,
+    MIN_GREY_WORLD_CLOUDS,
     PairRegistrations,
     describe_changes,
     fit_quality,
@@ -253,6 +255,33 @@ def test_a_match_whose_clouds_do_not_fit_takes_another_object_or_the_new_object_
     assert verified.unmatched_reference_ids == (1,)
     majority = verified_assignment(parse_method("bye-majority"), state, None, 1.0, frozenset(), registrations)
     assert majority.matches == {11: 2}  # 10 and 12: their majority pair does not fit
+
+
+COLOURS = ((0.8, 0.15, 0.15), (0.15, 0.7, 0.2), (0.2, 0.3, 0.8), (0.85, 0.8, 0.2), (0.6, 0.6, 0.6), (0.7, 0.3, 0.7))
+
+
+def test_a_match_of_the_right_shape_but_another_colour_takes_the_new_object_option():
+    # six boxes of one shape, one colour each; in the new trial (30 % darker light) the red box 1 is gone and a
+    # blue box of its shape was added (new id 31): its votes say 1, its cloud fits 1's, its colour does not
+    half = np.array([0.05, 0.04, 0.06])
+    reference = {i + 1: box_surface(np.array([float(i), 0.0, 0.06]), half, 2000, colour)
+                 for i, colour in enumerate(COLOURS)}
+    dim = np.array([1.0, 1.0, 1.0, 0.7, 0.7, 0.7])
+    new = {20 + r: moved(reference[r], yaw_motion(40.0, (0.0, 1.0, 0.0))) * dim for r in range(2, 7)}
+    new[31] = moved(box_surface(np.zeros(3), half, 2000, COLOURS[2]), yaw_motion(0.0, (0.0, -1.0, 0.06))) * dim
+    state = AssociationState(list(reference))
+    for new_id, reference_id in ((*((20 + r, r) for r in range(2, 7)), (31, 1))):
+        state.add_votes(new_id, [reference_id] * 8 + [5] * 2, [0.1] * 10)
+    registrations = PairRegistrations(new, reference)
+    assert registrations.motion(31, 1).overlap >= DEFAULT_MIN_OVERLAP  # the shape fits
+    assert registrations.colour_agreement(31, 1) < DEFAULT_MIN_COLOUR
+    assert min(registrations.colour_agreement(20 + r, r) for r in range(2, 7)) >= DEFAULT_MIN_COLOUR  # light: no
+    bye = parse_method("bye")
+    assert method_assignment(bye, state, None).matches[31] == 1  # the votes alone
+    verified = verified_assignment(bye, state, None, 1.0, frozenset(), registrations)
+    assert verified.matches == {20 + r: r for r in range(2, 7)} and verified.unmatched_reference_ids == (1,)
+    few = PairRegistrations({n: new[n] for n in list(new)[:MIN_GREY_WORLD_CLOUDS - 1]}, reference)
+    assert few.colour_agreement(22, 2) is None  # too few clouds to white-balance the trial: no colour check
 
 
 def test_an_object_found_fitting_its_old_place_keeps_its_id_whatever_a_look_alike_took_of_its_votes():
