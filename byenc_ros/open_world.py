@@ -23,7 +23,7 @@ from byenc_ros.association import Assignment, AssociationState, ScoreMatrix
 from byenc_ros.methods import MIN_CLOUD_POINTS, Method, method_assignment, usable_clouds
 from byenc_ros.novelty import NoveltyThreshold, novelty_score
 from byenc_ros.registration import MAX_DISTANCE_M, RigidMotion, register
-from byenc_ros.scores import AppearanceScores
+from byenc_ros.scores import AppearanceScores, bhattacharyya
 from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
 
 DEFAULT_MOVED_THRESHOLD_M = 0.10
@@ -116,9 +116,9 @@ class PairRegistrations:
             appearance = AppearanceScores()
             usable = [usable_clouds(clouds) for clouds in (self.new_clouds, self.reference_clouds)]
             self._colours = ({}, {}) if min(map(len, usable)) < MIN_GREY_WORLD_CLOUDS else tuple(
-                {i: d.colour for i, d in appearance.describe_trial(clouds).items()} for clouds in usable)
+                appearance.colour_histograms(clouds) for clouds in usable)
         new, reference = self._colours[0].get(int(new_id)), self._colours[1].get(int(reference_id))
-        return None if new is None or reference is None else float(np.sqrt(new) @ np.sqrt(reference))
+        return None if new is None or reference is None else float(bhattacharyya(new[None], reference[None])[0, 0])
 
     def misfit(self, new_id: int, reference_id: int, min_overlap: float = DEFAULT_MIN_OVERLAP,
                min_colour: float = DEFAULT_MIN_COLOUR) -> bool:

@@ -69,9 +69,15 @@ def _smoothed_histogram(hist: np.ndarray) -> np.ndarray:
     return (hist / total).ravel() if total > 0 else np.full(hist.size, 1.0 / hist.size)
 
 
-def _bhattacharyya(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def bhattacharyya(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Bhattacharyya coefficients (n, m) between rows of a (n, B) and b (m, B), each summing to 1."""
     return np.clip(np.sqrt(a) @ np.sqrt(b).T, 0.0, 1.0)
+
+
+def _balanced_trial(clouds: Mapping[int, np.ndarray]) -> tuple[dict[int, np.ndarray], np.ndarray | None]:
+    """A trial's clouds, checked, and its grey-world illuminant (AppearanceScores.illuminant; None without clouds)."""
+    checked = {int(i): _checked_cloud(int(i), c, min_points=4) for i, c in clouds.items()}
+    return checked, AppearanceScores.illuminant(checked) if checked else None
 
 
 @dataclass(frozen=True)
@@ -131,9 +137,10 @@ class AppearanceScores:
         means = np.array([np.asarray(cloud, dtype=np.float64)[:, 3:6].mean(axis=0) for cloud in clouds.values()])
         return np.maximum(means.mean(axis=0), 1e-3)
 
-    def describe(self, cloud: np.ndarray, illuminant: np.ndarray) -> AppearanceDescriptor:
-        """Descriptor of one (N, 6) cloud of a trial with the given grey-world illuminant."""
-        xyz, rgb = cloud[:, :3], cloud[:, 3:6] * (0.5 / illuminant)
+    def colour_histogram(self, cloud: np.ndarray, illuminant: np.ndarray) -> np.ndarray:
+        """The colour term of one (N, 6) cloud of a trial with the given grey-world illuminant: joint histogram of
+        rg chromaticity x brightness, smoothed, flattened, summing to 1."""
+        rgb = cloud[:, 3:6] * (0.5 / illuminant)
         brightness = rgb.sum(axis=1)
         chromaticity = rgb[:, :2] / np.maximum(brightness, 1e-6)[:, None]
         colour, _ = np.histogramdd(
@@ -141,7 +148,11 @@ class AppearanceScores:
             bins=(self.chroma_bins, self.chroma_bins, self.brightness_bins),
             range=[(0.0, 1.0), (0.0, 1.0), (0.0, 1.5)],
         )
+        return _smoothed_histogram(colour)
 
+    def describe(self, cloud: np.ndarray, illuminant: np.ndarray) -> AppearanceDescriptor:
+        """Descriptor of one (N, 6) cloud of a trial with the given grey-world illuminant."""
+        xyz = cloud[:, :3]
         centred = xyz - xyz.mean(axis=0)
         _, axes = np.linalg.eigh(np.cov(centred.T))
         projected = centred @ axes
@@ -156,17 +167,19 @@ class AppearanceScores:
         diameter = max(float(np.percentile(distances, 95.0)), 1e-6)
         shape, _ = np.histogram(np.clip(distances / diameter, 0.0, 1.5), bins=self.shape_bins, range=(0, 1.5))
         return AppearanceDescriptor(
-            colour=_smoothed_histogram(colour),
+            colour=self.colour_histogram(cloud, illuminant),
             extents=extents,
             shape=_smoothed_histogram(shape.astype(np.float64)),
         )
 
     def describe_trial(self, clouds: Mapping[int, np.ndarray]) -> dict[int, AppearanceDescriptor]:
-        checked = {int(i): _checked_cloud(int(i), c, min_points=4) for i, c in clouds.items()}
-        if not checked:
-            return {}
-        illuminant = self.illuminant(checked)
+        checked, illuminant = _balanced_trial(clouds)
         return {i: self.describe(cloud, illuminant) for i, cloud in checked.items()}
+
+    def colour_histograms(self, clouds: Mapping[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """The colour terms alone of describe_trial (no size or shape): what a colour check needs."""
+        checked, illuminant = _balanced_trial(clouds)
+        return {i: self.colour_histogram(cloud, illuminant) for i, cloud in checked.items()}
 
     def _described_reference(self, clouds: Mapping[int, np.ndarray]) -> dict[int, AppearanceDescriptor]:
         """describe_trial of the reference clouds, kept while the same (unmodified) arrays come again: the live
@@ -188,13 +201,13 @@ class AppearanceScores:
             return np.zeros((len(new), len(reference)))
         a, b = list(new.values()), list(reference.values())
         colour_a, colour_b = np.stack([d.colour for d in a]), np.stack([d.colour for d in b])
-        colour = _bhattacharyya(colour_a, colour_b)
+        colour = bhattacharyya(colour_a, colour_b)
         present_a = np.minimum(1.0, colour_a / self.presence_mass)
         present_b = np.minimum(1.0, colour_b / self.presence_mass)
         presence = np.minimum(present_a[:, None], present_b[None]).sum(axis=2) / np.maximum(
             np.maximum(present_a[:, None], present_b[None]).sum(axis=2), 1e-12
         )
-        shape = _bhattacharyya(np.stack([d.shape for d in a]), np.stack([d.shape for d in b]))
+        shape = bhattacharyya(np.stack([d.shape for d in a]), np.stack([d.shape for d in b]))
         log_ratio = np.log(np.stack([d.extents for d in a]))[:, None, :] - np.log(np.stack([d.extents for d in b]))
         size = np.exp(-(log_ratio**2).sum(axis=2) / (2.0 * self.size_sigma**2))
         terms = np.stack([colour, presence, size, shape])
