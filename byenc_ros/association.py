@@ -179,6 +179,11 @@ class AssociationState:
             return {}
         return {int(self._reference_ids[c]): int(counts[c]) for c in np.flatnonzero(counts)}
 
+    def vote_share(self, new_id: int, reference_id: int) -> float:
+        """Share of new_id's votes that went to reference_id (0 without votes)."""
+        tally = self.tally(new_id)
+        return tally.get(int(reference_id), 0) / max(sum(tally.values()), 1)
+
     def majority(self, new_id: int) -> int | None:
         """Reference id with the most votes (ties: the lowest id); None without votes."""
         counts = self._counts.get(int(new_id))

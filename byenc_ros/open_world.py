@@ -31,6 +31,14 @@ DEFAULT_MOVED_THRESHOLD_M = 0.10
 # pairs 0.90-1.00; added objects matched to removed ones 0.05-0.87; at 320x240, 0.8 kept 2 more of 275 objects
 # and lost 3 of 16 added ones to removed ids on scenes 7401-7408 and 7511-7515)
 DEFAULT_MIN_OVERLAP = 0.88
+# but a new cloud that lies on the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covers at least
+# MIN_PARTIAL_COVERAGE of it is a partial view of that object (the new trial saw fewer of its sides), when at least
+# PARTIAL_VIEW_MIN_SHARE of its votes say so too (cached scenes 7401-7410, 7501-7504, 7511-7515, 7521-7523: true pairs
+# below the overlap bar had fitness 0.98-1.00 and coverage 0.77-0.87; a small object on part of a larger one covers
+# less of it, a larger look-alike has the lower fitness)
+PARTIAL_VIEW_FITNESS = 0.97
+MIN_PARTIAL_COVERAGE = 0.75
+PARTIAL_VIEW_MIN_SHARE = 0.5
 # nor is a match whose colours agree less than this (`PairRegistrations.colour_agreement`; dev scenes 7401-7408 and
 # 7501-7503: true pairs 0.88-1.00, an added object of another colour matched to a removed one 0.18)
 DEFAULT_MIN_COLOUR = 0.5
@@ -120,12 +128,22 @@ class PairRegistrations:
         new, reference = self._colours[0].get(int(new_id)), self._colours[1].get(int(reference_id))
         return None if new is None or reference is None else float(bhattacharyya(new[None], reference[None])[0, 0])
 
-    def misfit(self, new_id: int, reference_id: int, min_overlap: float = DEFAULT_MIN_OVERLAP,
+    def misfit(self, new_id: int, reference_id: int, vote_share: float, min_overlap: float = DEFAULT_MIN_OVERLAP,
                min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
-        """Whether the pair's clouds show another object: they cover each other less than min_overlap (another
-        shape or size) or their colours agree less than min_colour (False when a cloud is missing or small)."""
+        """Whether the pair's clouds show another object: their colours agree less than min_colour, or they cover
+        each other less than min_overlap (another shape or size) and the new cloud is no partial view of the
+        reference one backed by vote_share, the share of its votes for it (`is_partial_view`). False when a
+        cloud is missing or small."""
         motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
-        return (motion is not None and motion.overlap < min_overlap) or (colour is not None and colour < min_colour)
+        misshapen = (motion is not None and motion.overlap < min_overlap
+                     and not (vote_share >= PARTIAL_VIEW_MIN_SHARE and is_partial_view(motion)))
+        return misshapen or (colour is not None and colour < min_colour)
+
+
+def is_partial_view(motion: RigidMotion) -> bool:
+    """Whether the registered new cloud lies on the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covers
+    most of it (reverse fitness >= MIN_PARTIAL_COVERAGE): the same object seen from fewer sides."""
+    return motion.fitness >= PARTIAL_VIEW_FITNESS and motion.reverse_fitness >= MIN_PARTIAL_COVERAGE
 
 
 def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
@@ -155,7 +173,9 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
             if reference_id not in voted or np.linalg.norm(centre - reference_centre) > 4.0 * IN_PLACE_MAX_M:
                 continue  # no vote for it, or too far (partial views shift centroids, hence 4x)
             motion = registrations.motion(new_id, reference_id)
-            if (motion is not None and not registrations.misfit(new_id, reference_id, min_overlap)
+            if (motion is not None
+                    and not registrations.misfit(new_id, reference_id, state.vote_share(new_id, reference_id),
+                                                 min_overlap)
                     and motion.moved_distance(reference_centre) <= IN_PLACE_MAX_M):
                 fits.append((motion.overlap, new_id, reference_id))
     matches: dict[int, int] = {}
@@ -223,7 +243,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     for _ in range(rounds):
         assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits | pinned, shares)
         found = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
-                 if registrations.misfit(new_id, reference_id, min_overlap)}
+                 if registrations.misfit(new_id, reference_id, state.vote_share(new_id, reference_id), min_overlap)}
         if not found:
             return _with_matches(assignment, in_place)
         misfits |= found

@@ -9,9 +9,11 @@ occupied when `occupied_fraction` of them are occupied; an occupied frame also n
 mask shows there (the majority label of the occupied points, 0 for no mask). A place that another object now
 fills, or where only unsegmented surface lies at the old depth (the support a flat object stood on), is no
 evidence that the old object is still there: frames occupied by a new instance that is matched to another
-reference object, or by no mask, count as free. An unmatched reference object is removed when at least
-`min_free_frames` frames found its place free (so counted) and more frames found it free than occupied;
-otherwise it is unseen.
+reference object, or by no mask, count as free; not so an unmasked surface where the object stood above its
+support (most of those points more than `margin_m` over the cloud's bottom, world z up): the support cannot lie
+there, so something the segmenter missed does, and the frame counts as occupied (in no `occupied_by` count).
+An unmatched reference object is removed when at least `min_free_frames` frames found its place free (so
+counted) and more frames found it free than occupied; otherwise it is unseen.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ class PlaceCheckConfig:
     min_points: int = 30
     free_fraction: float = 0.6
     occupied_fraction: float = 0.3
+    raised_fraction: float = 0.5  # of the unmasked surface points: above the support, something unsegmented is there
     min_free_frames: int = 3
     max_points: int = 400  # points per reference cloud that are projected (a fixed subsample)
     depth_min_m: float = 0.1
@@ -41,7 +44,8 @@ class PlaceCheckConfig:
 @dataclass
 class PlaceEvidence:
     """Per reference id, the new-trial frames that found its old place free / occupied, and of the occupied
-    ones, how many showed which new instance there (occupied_by[reference id][new id], 0 = no mask)."""
+    ones, how many showed which new instance there (occupied_by[reference id][new id], 0 = no mask; not counted:
+    frames of an unmasked surface above the support)."""
 
     free: Counter = field(default_factory=Counter)
     occupied: Counter = field(default_factory=Counter)
@@ -54,12 +58,13 @@ class PlaceEvidence:
         free, occupied = self.free[reference_id] + filled, self.occupied[reference_id] - filled
         return free >= config.min_free_frames and free > occupied
 
-    def add(self, reference_id: int, verdict: str, new_id: int = 0) -> None:
+    def add(self, reference_id: int, verdict: str, new_id: int | None = 0) -> None:
         if verdict == "free":
             self.free[reference_id] += 1
         else:
             self.occupied[reference_id] += 1
-            self.occupied_by.setdefault(reference_id, Counter())[new_id] += 1
+            if new_id is not None:
+                self.occupied_by.setdefault(reference_id, Counter())[new_id] += 1
 
     def merge(self, other: PlaceEvidence) -> None:
         self.free.update(other.free)
@@ -92,18 +97,20 @@ class PlaceChecker:
     def __init__(self, reference_clouds: Mapping[int, np.ndarray], config: PlaceCheckConfig = PlaceCheckConfig()):
         self.config = config
         rng = np.random.default_rng(0)
-        self._points = {}
+        self._points, self._raised = {}, {}
         for reference_id, cloud in reference_clouds.items():
             xyz = np.asarray(cloud[:, :3], np.float64)
             if len(xyz) > config.max_points:
                 xyz = xyz[np.sort(rng.choice(len(xyz), config.max_points, replace=False))]
             self._points[int(reference_id)] = xyz
+            # points higher over the cloud's bottom than the depth margin: the support cannot be at their depth
+            self._raised[int(reference_id)] = xyz[:, 2] - np.percentile(xyz[:, 2], 2) > config.margin_m
         self.evidence = PlaceEvidence()
         self.frames = 0
 
-    def frame_verdicts(self, frame: Frame) -> dict[int, tuple[str, int]]:
-        """{reference id: ("free", 0) | ("occupied", new instance id there)} for the objects whose old place
-        this frame shows."""
+    def frame_verdicts(self, frame: Frame) -> dict[int, tuple[str, int | None]]:
+        """{reference id: ("free", 0) | ("occupied", new instance id there, 0 for no mask, None for an unmasked
+        surface above the support)} for the objects whose old place this frame shows."""
         config = self.config
         R, t = frame.T_world_cam[:3, :3], frame.T_world_cam[:3, 3]
         K, height, width = frame.K, frame.height, frame.width
@@ -114,13 +121,13 @@ class PlaceChecker:
             ahead = (z > config.depth_min_m) & (z < config.depth_max_m)
             if not ahead.any():
                 continue
-            camera, z = camera[ahead], z[ahead]
+            camera, z, raised = camera[ahead], z[ahead], self._raised[reference_id][ahead]
             u = np.floor(K[0, 0] * camera[:, 0] / z + K[0, 2]).astype(np.int64)
             v = np.floor(K[1, 1] * camera[:, 1] / z + K[1, 2]).astype(np.int64)
             inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
             if inside.sum() < config.min_points:
                 continue
-            v, u, z = v[inside], u[inside], z[inside]
+            v, u, z, raised = v[inside], u[inside], z[inside], raised[inside]
             measured = frame.depth_m[v, u]
             valid = np.isfinite(measured) & (measured > 0)
             free = int((valid & (measured > z + config.margin_m)).sum())
@@ -132,11 +139,15 @@ class PlaceChecker:
             if free >= config.free_fraction * seen:
                 verdicts[reference_id] = ("free", 0)
             elif occupied >= config.occupied_fraction * seen:
-                labels, counts = np.unique(frame.instances[v[at_surface], u[at_surface]], return_counts=True)
-                verdicts[reference_id] = ("occupied", int(labels[np.argmax(counts)]))
+                labels = frame.instances[v[at_surface], u[at_surface]]
+                values, counts = np.unique(labels, return_counts=True)
+                new_id = int(values[np.argmax(counts)])
+                if new_id == 0 and raised[at_surface][labels == 0].mean() >= config.raised_fraction:
+                    new_id = None
+                verdicts[reference_id] = ("occupied", new_id)
         return verdicts
 
-    def update(self, frame: Frame) -> dict[int, tuple[str, int]]:
+    def update(self, frame: Frame) -> dict[int, tuple[str, int | None]]:
         """Add one new-trial frame's verdicts to the evidence; returns them."""
         verdicts = self.frame_verdicts(frame)
         for reference_id, (verdict, new_id) in verdicts.items():

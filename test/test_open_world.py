@@ -24,6 +24,7 @@ from byenc_ros.open_world import (
     fit_quality,
     fit_weighted_shares,
     in_place_matches,
+    is_partial_view,
     novel_ids,
     verified_assignment,
 )
@@ -122,8 +123,9 @@ def test_an_old_place_seen_through_is_free_a_surface_there_occupied_and_out_of_v
     behind = box_surface(np.array([-2.0, 0.0, 0.0]), np.array([0.05, 0.1, 0.1]), 500, (0.5, 0.5, 0.5))
     checker = PlaceChecker({1: at_2m, 2: behind})
     assert checker.frame_verdicts(wall_frame(4.0)) == {1: ("free", 0)}  # the wall behind the old place: seen through
-    assert checker.frame_verdicts(wall_frame(1.95)) == {1: ("occupied", 0)}  # a surface where the object was
     assert checker.frame_verdicts(wall_frame(1.95, instance_id=7)) == {1: ("occupied", 7)}  # new instance 7 there
+    # an unmasked surface where the object stood 20 cm tall: not the support, something unsegmented is there
+    assert checker.frame_verdicts(wall_frame(1.95)) == {1: ("occupied", None)}
     assert checker.frame_verdicts(wall_frame(1.0)) == {}  # something in front: occluded, no evidence
     for _ in range(3):
         checker.update(wall_frame(4.0))
@@ -137,6 +139,15 @@ def test_an_old_place_seen_through_is_free_a_surface_there_occupied_and_out_of_v
     assert not filled.evidence.removed(1, config) and not filled.evidence.removed(1, config, others={8})
     assert filled.evidence.removed(1, config, others={7})
     assert PlaceEvidence.from_payload(filled.evidence.to_payload()) == filled.evidence
+    # an unmasked surface at the old depth: free for a flat object (it may be the support it lay on), not for a tall one
+    flat = box_surface(np.array([2.0, 0.0, 0.0]), np.array([0.05, 0.1, 0.01]), 500, (0.5, 0.5, 0.5))
+    unmasked = PlaceChecker({1: at_2m, 3: flat})
+    assert unmasked.frame_verdicts(wall_frame(1.95)) == {1: ("occupied", None), 3: ("occupied", 0)}
+    for _ in range(4):
+        unmasked.update(wall_frame(1.95))
+    assert unmasked.evidence.removed(3, config) and not unmasked.evidence.removed(1, config)
+    assert unmasked.evidence.occupied[1] == 4 and 1 not in unmasked.evidence.occupied_by
+    assert PlaceEvidence.from_payload(unmasked.evidence.to_payload()) == unmasked.evidence
 
 
 def clustered_bank(seed: int = 0) -> tuple[MemoryBank, np.ndarray]:
@@ -282,6 +293,29 @@ def test_a_match_of_the_right_shape_but_another_colour_takes_the_new_object_opti
     assert verified.matches == {20 + r: r for r in range(2, 7)} and verified.unmatched_reference_ids == (1,)
     few = PairRegistrations({n: new[n] for n in list(new)[:MIN_GREY_WORLD_CLOUDS - 1]}, reference)
     assert few.colour_agreement(22, 2) is None  # too few clouds to white-balance the trial: no colour check
+
+
+def test_a_partial_view_below_the_overlap_bar_keeps_its_id_when_most_of_its_votes_say_so():
+    # the new trial saw the moved L shape from one side only: its cloud lies on the reference cloud, covering 0.82
+    seen = moved(L_SHAPE[L_SHAPE[:, 1] < 2.04], yaw_motion(50.0, (0.5, -1.0, 0.0)))
+    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    registrations = PairRegistrations({10: seen}, {1: L_SHAPE, 2: cube})
+    motion = registrations.motion(10, 1)
+    assert motion.overlap < DEFAULT_MIN_OVERLAP and is_partial_view(motion)
+    bye = parse_method("bye")
+    backed = AssociationState([1, 2])
+    backed.add_votes(10, [1] * 7 + [2] * 3)
+    assert verified_assignment(bye, backed, None, 1.0, frozenset(), registrations).matches == {10: 1}
+    weak = AssociationState([1, 2])
+    weak.add_votes(10, [1] * 4 + [2] * 6)  # 2 (a cube) does not fit, and 0.4 of the votes do not back the view
+    assert verified_assignment(bye, weak, None, 1.0, frozenset(), registrations).unmatched_new_ids == (10,)
+    # neither is a piece of it (a small object on part of a larger one) nor a 25 % larger look-alike
+    centre = L_SHAPE[:, :3].mean(axis=0)
+    piece = L_SHAPE[L_SHAPE[:, 0] < 0.97]
+    larger = np.hstack([(L_SHAPE[:, :3] - centre) * 1.25 + centre, L_SHAPE[:, 3:]])
+    for other in (piece, larger):
+        motion = PairRegistrations({10: moved(other, yaw_motion(50.0, (0.5, -1.0, 0.0)))}, {1: L_SHAPE}).motion(10, 1)
+        assert motion.overlap < DEFAULT_MIN_OVERLAP and not is_partial_view(motion)
 
 
 def test_an_object_found_fitting_its_old_place_keeps_its_id_whatever_a_look_alike_took_of_its_votes():
