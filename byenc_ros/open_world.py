@@ -33,9 +33,9 @@ DEFAULT_MOVED_THRESHOLD_M = 0.10
 DEFAULT_MIN_OVERLAP = 0.88
 # but a new cloud that lies on the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covers at least
 # MIN_PARTIAL_COVERAGE of it is a partial view of that object (the new trial saw fewer of its sides), when at least
-# PARTIAL_VIEW_MIN_SHARE of its votes say so too (cached scenes 7401-7410, 7501-7504, 7511-7515, 7521-7523: true pairs
-# below the overlap bar had fitness 0.98-1.00 and coverage 0.77-0.87; a small object on part of a larger one covers
-# less of it, a larger look-alike has the lower fitness)
+# PARTIAL_VIEW_MIN_SHARE of its votes say so too (scenes 7401-7410, 7501-7504, 7511-7515, 7521-7523: four of the six
+# true pairs below the overlap bar had fitness 0.98-1.00 and coverage 0.77-0.87; a small object on part of a larger
+# one covers less of it, a larger look-alike has the lower fitness; fresh 7609: a pair with 2 % of the votes)
 PARTIAL_VIEW_FITNESS = 0.97
 MIN_PARTIAL_COVERAGE = 0.75
 PARTIAL_VIEW_MIN_SHARE = 0.5
