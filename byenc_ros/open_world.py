@@ -222,7 +222,8 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
                         novel: frozenset[int], registrations: PairRegistrations,
                         min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4) -> Assignment:
     """The method's assignment, with the geometric check of each match: a pair whose clouds do not cover each
-    other (registration overlap below min_overlap: another shape or size) or whose colours do not agree
+    other (registration overlap below min_overlap: another shape or size; unless the new cloud is a partial view of
+    the reference one, backed by most of its votes) or whose colours do not agree
     (`PairRegistrations.misfit`) may not match, and the assignment is made again (the new instance may then take
     another reference object, or none: "added"). With a provider, a pair without a single vote may not match
     either: a provider's score alone makes no id (an added object that looks like a removed one would take its id;
