@@ -105,7 +105,7 @@
     # std_srvs/Trigger service that publishes the final assignment
     finalize_service: "byenc/finalize"
     # most running (final: false) updates per second; sent when votes or the instance map changed (range [0.1, 1000.0])
-    publish_rate_hz: 20.0
+    publish_rate_hz: 50.0
     # publish the final assignment after this long without votes [s] (range [0.1, 86400.0])
     idle_timeout_s: 5.0
     # open world: new instances that are none of the reference objects (novelty score above the threshold calibrated on the reference bank; in the final message also a cloud that does not fit its match's) take no reference id

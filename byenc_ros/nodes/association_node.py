@@ -102,7 +102,7 @@ PARAMETERS: ParameterTable = {
                                                   "reference object's old position"),
     "finalize_service": ParameterSpec(FINALIZE_SERVICE, "std_srvs/Trigger service that publishes the final "
                                                         "assignment"),
-    "publish_rate_hz": ParameterSpec(20.0, "most running (final: false) updates per second; sent when votes or the "
+    "publish_rate_hz": ParameterSpec(50.0, "most running (final: false) updates per second; sent when votes or the "
                                            "instance map changed", (0.1, 1000.0)),
     "idle_timeout_s": ParameterSpec(5.0, "publish the final assignment after this long without votes [s]",
                                     (0.1, 86400.0)),
