@@ -146,6 +146,15 @@ def is_partial_view(motion: RigidMotion) -> bool:
     return motion.fitness >= PARTIAL_VIEW_FITNESS and motion.reverse_fitness >= MIN_PARTIAL_COVERAGE
 
 
+def fits_majority(state: AssociationState, registrations: PairRegistrations, new_id: int,
+                  min_overlap: float = DEFAULT_MIN_OVERLAP) -> bool:
+    """Whether new_id's cloud fits that of the reference object most of its votes are for: registered, no
+    `PairRegistrations.misfit` (False without votes or a usable cloud)."""
+    reference_id = state.majority(new_id)
+    return (reference_id is not None and registrations.motion(new_id, reference_id) is not None
+            and not registrations.misfit(new_id, reference_id, state.vote_share(new_id, reference_id), min_overlap))
+
+
 def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
     """(new id, reference id) pairs without a single vote."""
     shares = state.probabilities()
@@ -230,14 +239,16 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     dev and fresh open scenes: added F1 0.89 -> 0.93).
     An object found in its old place (`in_place_matches`) keeps its id however few of its votes it has, if any:
     a look-alike elsewhere can take most of its votes (fresh scene 5401: two unmoved look-alikes swapped by the
-    Hungarian).
+    Hungarian). Nor is a new instance novel whose cloud fits the reference object most of its votes are for
+    (`fits_majority`): the shapes and colours outweigh the embedding distance (scene 7602: a teddy, 56 % of its
+    votes for itself, a partial view of its reference cloud, colour 0.99, novelty score 1.15x the threshold).
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
     object, the one whose cloud fits it better takes it."""
     in_place = in_place_matches(state, registrations, min_overlap)
     taken = set(in_place.values())
     pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
               if (n in in_place or r in taken) and in_place.get(n) != r}
-    novel = novel - set(in_place)
+    novel = frozenset(n for n in novel - set(in_place) if not fits_majority(state, registrations, n, min_overlap))
     unvoted = unvoted_pairs(state) - set(in_place.items()) if method.votes and method.provider else set()
     shares = fit_weighted_shares(state, registrations) if method.votes and method.name != "bye-majority" else None
     misfits: set[tuple[int, int]] = set()

@@ -23,6 +23,7 @@ from byenc_ros.open_world import (
     describe_changes,
     fit_quality,
     fit_weighted_shares,
+    fits_majority,
     in_place_matches,
     is_partial_view,
     novel_ids,
@@ -316,6 +317,22 @@ def test_a_partial_view_below_the_overlap_bar_keeps_its_id_when_most_of_its_vote
     for other in (piece, larger):
         motion = PairRegistrations({10: moved(other, yaw_motion(50.0, (0.5, -1.0, 0.0)))}, {1: L_SHAPE}).motion(10, 1)
         assert motion.overlap < DEFAULT_MIN_OVERLAP and not is_partial_view(motion)
+
+
+def test_a_novelty_flagged_instance_whose_cloud_fits_the_object_of_most_of_its_votes_is_that_object():
+    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    plate = box_surface(np.array([-2.0, 1.0, 0.01]), np.array([0.15, 0.15, 0.01]), 3000, (0.8, 0.2, 0.2))
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1] * 6 + [2] * 4)  # 10 is the moved L shape, its embeddings far from the bank's
+    state.add_votes(11, [1] * 8 + [2] * 2)  # 11 is an added plate of the L's colour, voting for the L too
+    new = {10: moved(L_SHAPE, yaw_motion(50.0, (0.5, -1.0, 0.0))), 11: plate}
+    registrations = PairRegistrations(new, {1: L_SHAPE, 2: cube})
+    assert fits_majority(state, registrations, 10) and not fits_majority(state, registrations, 11)
+    bye, novel = parse_method("bye"), frozenset({10, 11})
+    assert method_assignment(bye, state, None, 1.0, novel).matches == {}  # the novelty flags alone: both added
+    for method in (bye, parse_method("bye-majority")):
+        assignment = verified_assignment(method, state, None, 1.0, novel, registrations)
+        assert assignment.matches == {10: 1} and 11 in assignment.unmatched_new_ids
 
 
 def test_an_object_found_fitting_its_old_place_keeps_its_id_whatever_a_look_alike_took_of_its_votes():
