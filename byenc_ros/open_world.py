@@ -128,15 +128,16 @@ class PairRegistrations:
         new, reference = self._colours[0].get(int(new_id)), self._colours[1].get(int(reference_id))
         return None if new is None or reference is None else float(bhattacharyya(new[None], reference[None])[0, 0])
 
-    def misfit(self, new_id: int, reference_id: int, vote_share: float, min_overlap: float = DEFAULT_MIN_OVERLAP,
-               min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
+    def misfit(self, new_id: int, reference_id: int, state: AssociationState,
+               min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
         """Whether the pair's clouds show another object: their colours agree less than min_colour, or they cover
         each other less than min_overlap (another shape or size) and the new cloud is no partial view of the
-        reference one backed by vote_share, the share of its votes for it (`is_partial_view`). False when a
-        cloud is missing or small."""
+        reference one backed by PARTIAL_VIEW_MIN_SHARE of new_id's votes in `state` (`is_partial_view`). False
+        when a cloud is missing or small."""
         motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
         misshapen = (motion is not None and motion.overlap < min_overlap
-                     and not (vote_share >= PARTIAL_VIEW_MIN_SHARE and is_partial_view(motion)))
+                     and not (is_partial_view(motion)
+                              and state.vote_share(new_id, reference_id) >= PARTIAL_VIEW_MIN_SHARE))
         return misshapen or (colour is not None and colour < min_colour)
 
 
@@ -152,7 +153,7 @@ def fits_majority(state: AssociationState, registrations: PairRegistrations, new
     `PairRegistrations.misfit` (False without votes or a usable cloud)."""
     reference_id = state.majority(new_id)
     return (reference_id is not None and registrations.motion(new_id, reference_id) is not None
-            and not registrations.misfit(new_id, reference_id, state.vote_share(new_id, reference_id), min_overlap))
+            and not registrations.misfit(new_id, reference_id, state, min_overlap))
 
 
 def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
@@ -183,8 +184,7 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
                 continue  # no vote for it, or too far (partial views shift centroids, hence 4x)
             motion = registrations.motion(new_id, reference_id)
             if (motion is not None
-                    and not registrations.misfit(new_id, reference_id, state.vote_share(new_id, reference_id),
-                                                 min_overlap)
+                    and not registrations.misfit(new_id, reference_id, state, min_overlap)
                     and motion.moved_distance(reference_centre) <= IN_PLACE_MAX_M):
                 fits.append((motion.overlap, new_id, reference_id))
     matches: dict[int, int] = {}
@@ -255,7 +255,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     for _ in range(rounds):
         assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits | pinned, shares)
         found = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
-                 if registrations.misfit(new_id, reference_id, state.vote_share(new_id, reference_id), min_overlap)}
+                 if registrations.misfit(new_id, reference_id, state, min_overlap)}
         if not found:
             return _with_matches(assignment, in_place)
         misfits |= found
