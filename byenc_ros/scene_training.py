@@ -38,6 +38,7 @@ class TrainingSummary:
     train_s: float
     bank_s: float
     device: str
+    threads: int
 
 
 
@@ -70,6 +71,7 @@ def train_scene_model(
         frames=instance_map.frames_integrated, best_iteration=result.best_iteration,
         best_val_loss=float(result.best_val_loss), iterations=result.iterations, map_s=map_s,
         train_s=result.elapsed_s, bank_s=time.perf_counter() - started, device=result.device,
+        threads=result.threads,
     )
     (out_dir / SUMMARY_NAME).write_text(json.dumps(asdict(summary), indent=2))
     return summary

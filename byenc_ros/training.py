@@ -45,7 +45,8 @@ class TrainConfig:
     val_every: iterations between validations; patience: validations without improvement before
     stopping early (None = never). bn_calibration_batches: training batches that re-estimate the
     BatchNorm statistics before each validation / checkpoint (0 = keep the momentum averages).
-    num_threads: torch CPU threads during training (None = the CPUs this process may use).
+    num_threads: torch CPU threads during training (None = `free_cpus()` when training starts: on two cores
+    beside one CPU-bound process one thread trained in 151 s and two in 187 s; idle, two threads are faster).
     """
 
     arch: str = "pointnet"
@@ -109,6 +110,27 @@ class TrainResult:
     preprocess_s: float
     elapsed_s: float
     device: str
+    threads: int
+
+
+def free_cpus(window_s: float = 0.25) -> int:
+    """CPUs of this process's affinity that other processes on the machine leave idle: the machine's busy CPU
+    time over window_s (/proc/stat: user, nice, system, irq, softirq) less this process's own, rounded to whole
+    CPUs, at least 1."""
+    cpus = len(os.sched_getaffinity(0))
+
+    def busy_s() -> float:
+        user, nice, system, _, _, irq, softirq = (int(v) for v in Path("/proc/stat").read_text().split()[1:8])
+        return (user + nice + system + irq + softirq) / os.sysconf("SC_CLK_TCK")
+
+    def own_s() -> float:
+        times = os.times()
+        return times.user + times.system
+
+    busy, own, started = busy_s(), own_s(), time.monotonic()
+    time.sleep(window_s)
+    others = (busy_s() - busy - (own_s() - own)) / (time.monotonic() - started)
+    return min(cpus, max(1, math.floor(cpus - others + 0.5)))
 
 
 def nt_xent_loss(
@@ -284,7 +306,7 @@ def train_encoder(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
-    torch.set_num_threads(config.num_threads or len(os.sched_getaffinity(0)))
+    torch.set_num_threads(config.num_threads or free_cpus())
     try:
         return _train(points_list, labels, config, out_dir, start)
     finally:
@@ -380,6 +402,7 @@ def _train(
         preprocess_s=preprocess_s,
         elapsed_s=time.perf_counter() - start,
         device=str(device),
+        threads=torch.get_num_threads(),
     )
 
 

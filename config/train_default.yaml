@@ -21,5 +21,5 @@ channel_gain_max: 0.2     #   and per-channel gains x U(0.8, 1.2), for lighting 
 l2_normalize_embeddings: true
 seed: 0
 device: auto              # auto = CUDA when available, else CPU
-num_threads: null         # torch CPU threads; null = the CPUs this process may use
+num_threads: null         # torch CPU threads; null = the CPUs other processes leave idle when training starts (training.free_cpus)
 progress: true

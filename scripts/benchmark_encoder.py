@@ -37,8 +37,9 @@ from byenc_ros.preprocess import preprocess_batch  # noqa: E402
 from byenc_ros.training import TrainConfig  # noqa: E402
 
 
-def time_per_sample(function, clouds: list[np.ndarray], batch: int, repeats: int) -> float:
-    """Median over repeats of the ms per cloud of running function on all clouds, `batch` at a time."""
+def time_per_sample(function, clouds: list[np.ndarray] | np.ndarray, batch: int, repeats: int) -> float:
+    """Median over repeats of the ms per item of running function on all clouds (or embeddings), `batch` at a
+    time."""
     function(clouds[:batch])
     times = []
     for _ in range(repeats):
@@ -94,9 +95,10 @@ def main(argv: list[str] | None = None) -> int:
                     lambda c, m=model: preprocess_batch(c, m.num_points, m.voxel_size, m.subsample_factor),
                     clouds, batch, args.repeats,
                 )
+                query = time_per_sample(bank.query, model.embed(clouds, batch_size=batch), batch, args.repeats)
                 print(
                     f"{arch:<9} {num_points:>6} {batch:>5} {prep:>11.2f} {embedded - prep:>8.2f} "
-                    f"{total - embedded:>6.2f} {total:>16.2f} {floor:>6.2f} {total / floor:>8.1f}"
+                    f"{query:>6.2f} {total:>16.2f} {floor:>6.2f} {total / floor:>8.1f}"
                 )
     print(f"load after: {os.getloadavg()[0]:.2f}")
     return 0

@@ -13,12 +13,14 @@ and association success (Hungarian on the per-object vote shares, as BYE does). 
 `--profile` also prints where the training time goes: the torch operators by self CPU time.
 The floor printed beside the training time is forward + backward (3x the forward's matmul FLOPs) of every
 iteration's 2 x batch_size clouds at the float32 matmul rate measured just before training (`compute_floor`).
+Threads: the config's `num_threads`, else what the trainer would pick (`training.free_cpus`), for both.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import resource
@@ -45,7 +47,7 @@ from torch.profiler import ProfilerActivity, profile  # noqa: E402
 from byenc_ros.bag_io import TrialReader  # noqa: E402
 from byenc_ros.checkpoint import EmbeddingModel  # noqa: E402
 from byenc_ros.mapping import InstanceMap  # noqa: E402
-from byenc_ros.training import TrainConfig, train_encoder  # noqa: E402
+from byenc_ros.training import TrainConfig, free_cpus, train_encoder  # noqa: E402
 
 
 def simulated_scene(
@@ -134,8 +136,8 @@ def main(argv: list[str] | None = None) -> int:
         simulated_scene(args.scene) if args.scene else synthetic_scene(args)
     )
     scene_s = time.perf_counter() - started
-    threads = config.num_threads or len(os.sched_getaffinity(0))
-    torch.set_num_threads(threads)
+    config = dataclasses.replace(config, num_threads=config.num_threads or free_cpus())
+    torch.set_num_threads(config.num_threads)
     gflops = matmul_gflops()
     load_before = os.getloadavg()[0]
     profiler = profile(activities=[ProfilerActivity.CPU]) if args.profile else contextlib.nullcontext()
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         f"x_floor={result.elapsed_s / floor_s:.2f} matmul={gflops:.0f}GFLOP/s "
         f"iterations={result.iterations} "
         f"best_it={result.best_iteration} best_val={result.best_val_loss:.4f} bank_embed_s={bank_s:.1f} "
-        f"threads={threads} "
+        f"threads={result.threads} "
         f"load1={load_before:.2f}->{os.getloadavg()[0]:.2f} "
         f"peak_rss_mb={resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f}\n" + "  ".join(scores),
         flush=True,

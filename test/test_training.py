@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import csv
 import math
+import os
+import subprocess
+import sys
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +21,7 @@ from byenc_ros.preprocess import preprocess_batch
 from byenc_ros.training import (
     PairSampler,
     TrainConfig,
+    free_cpus,
     nt_xent_loss,
     split_train_val,
     train_encoder,
@@ -168,3 +174,37 @@ def test_dgcnn_trains_and_its_checkpoint_loads(scene, tmp_path: Path):
     assert len(read_log(result.log_csv_path)) == 2
     embeddings = EmbeddingModel.load(result.checkpoint_path, expected_arch="dgcnn").embed(points[:3])
     assert embeddings.shape == (3, 128) and np.isfinite(embeddings).all()
+
+
+def test_free_cpus_leaves_out_the_cpus_other_processes_keep_busy():
+    cpus = len(os.sched_getaffinity(0))
+    spinners = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(cpus)]
+    try:
+        time.sleep(0.5)  # the spinners are running
+        assert free_cpus() == 1
+    finally:
+        for spinner in spinners:
+            spinner.kill()
+            spinner.wait()
+
+
+def test_free_cpus_does_not_count_this_process_own_work():
+    cpus = len(os.sched_getaffinity(0))
+    free_while_idle = free_cpus()
+    done = threading.Event()
+
+    def multiply() -> None:
+        torch.set_num_threads(cpus)
+        a = torch.randn(1024, 1024)
+        while not done.is_set():
+            a @ a
+
+    worker = threading.Thread(target=multiply)
+    worker.start()
+    try:
+        time.sleep(0.2)
+        # this process now keeps every CPU busy; other processes can only have got less CPU time
+        assert free_cpus() >= free_while_idle
+    finally:
+        done.set()
+        worker.join()

@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{summary.frames} frames ({reader.stats.skipped_total} skipped)")
     print(f"map {summary.map_s:.1f} s, training {summary.train_s:.1f} s ({summary.iterations} iterations, best "
           f"validation loss {summary.best_val_loss:.4f} at {summary.best_iteration}), bank {summary.bank_s:.1f} s "
-          f"on {summary.device}")
+          f"on {summary.device}, {summary.threads} thread(s)")
     print(f"wrote {args.out}")
     return 0
 
