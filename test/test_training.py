@@ -189,7 +189,7 @@ def test_free_cpus_leaves_out_the_cpus_other_processes_keep_busy():
 
 
 def test_free_cpus_does_not_count_this_process_own_work():
-    cpus = len(os.sched_getaffinity(0))
+    cpus, threads = len(os.sched_getaffinity(0)), torch.get_num_threads()
     free_while_idle = free_cpus()
     done = threading.Event()
 
@@ -208,3 +208,4 @@ def test_free_cpus_does_not_count_this_process_own_work():
     finally:
         done.set()
         worker.join()
+        torch.set_num_threads(threads)
