@@ -147,7 +147,9 @@ class OpenWorldReport:
 
     added: new instances seen only in the new trial (added, or hidden from the reference trajectory) are the
     positives, predicted = no reference id; removed: reference objects taken away (not those that are still
-    there but unseen) are the positives, predicted = removed_reference_ids. moved: over the objects matched to
+    there but unseen) are the positives, predicted = removed_reference_ids; unseen: reference objects still
+    there that the new trajectory never showed (gt `hidden_in_new`) are the positives, predicted =
+    unseen_reference_ids. moved: over the objects matched to
     their true reference object. Relocalisation as in Living Scenes, over the correctly matched moved objects:
     RTE = distance between the predicted and the true motion of the reference centroid, RRE = angle of
     R_pred^T R_true, taken up to the object's own symmetry (the smallest over gt's `symmetry_yaws_deg`, the yaws
@@ -156,6 +158,7 @@ class OpenWorldReport:
     method: str
     added: Detection = field(default_factory=Detection)
     removed: Detection = field(default_factory=Detection)
+    unseen: Detection = field(default_factory=Detection)
     moved_correct: int = 0
     moved_total: int = 0
     displacement_errors_m: list[float] = field(default_factory=list)
@@ -166,7 +169,7 @@ class OpenWorldReport:
     motion_of_moved_m: list[float] = field(default_factory=list)
 
     def merge(self, other: OpenWorldReport) -> None:
-        for mine, theirs in ((self.added, other.added), (self.removed, other.removed)):
+        for mine, theirs in ((self.added, other.added), (self.removed, other.removed), (self.unseen, other.unseen)):
             mine.tp, mine.fp, mine.fn = mine.tp + theirs.tp, mine.fp + theirs.fp, mine.fn + theirs.fn
         self.moved_correct += other.moved_correct
         self.moved_total += other.moved_total
@@ -209,6 +212,7 @@ def open_world_scores(gt: dict, assignment: Assignment, changes: ChangeReport, m
     predicted_added = {n for n in seen_new if n in changes.objects and changes.objects[n].reference_id is None}
     report.added.add(predicted_added, set(gt["added"]) | set(gt["hidden_in_reference"]))
     report.removed.add(set(changes.removed_reference_ids), set(gt["removed"]))
+    report.unseen.add(set(changes.unseen_reference_ids), set(gt["hidden_in_new"]))
     for item in gt["objects"]:
         change = changes.objects.get(item["new_id"])
         if change is None or assignment.reference_of(item["new_id"]) != item["reference_id"]:
@@ -242,18 +246,20 @@ def motion_range(report: OpenWorldReport) -> str:
 
 
 def open_world_table(reports: list[OpenWorldReport]) -> str:
-    """Methods as rows: added and removed P / R / F1, moved accuracy, median errors, relocalisation recall."""
+    """Methods as rows: added, removed and unseen P / R / F1, moved accuracy, median errors, relocalisation
+    recall."""
     def median(values: list[float], scale: float = 1.0) -> str:
         return f"{scale * float(np.median(values)):.1f}" if values else "-"
 
     width = max(16, *(len(r.method) + 2 for r in reports))
-    lines = [f"{'':<{width}} {'added P/R/F1':>18} {'removed P/R/F1':>18} {'moved acc':>12} {'disp err cm':>12} "
+    lines = [f"{'':<{width}} {'added P/R/F1':>18} {'removed P/R/F1':>18} {'unseen P/R/F1':>18} {'moved acc':>12} "
+             f"{'disp err cm':>12} "
              f"{'RTE cm':>7} {'RRE deg':>8} {'raw':>6} {'@10cm,10deg':>12} {'unmoved max/moved min cm':>25}"]
     for r in reports:
         def prf(d: Detection) -> str:
             return f"{d.precision:.2f}/{d.recall:.2f}/{d.f1:.2f}"
         moved = f"{r.moved_correct}/{r.moved_total}" if r.moved_total else "-"
-        lines.append(f"{r.method:<{width}} {prf(r.added):>18} {prf(r.removed):>18} {moved:>12} "
+        lines.append(f"{r.method:<{width}} {prf(r.added):>18} {prf(r.removed):>18} {prf(r.unseen):>18} {moved:>12} "
                      f"{median(r.displacement_errors_m, 100):>12} {median(r.rte_m, 100):>7} {median(r.rre_deg):>8} "
                      f"{median(r.rre_raw_deg):>6} "
                      f"{(f'{r.relocalised:.2f} ({len(r.rte_m)})' if r.rte_m else '-'):>12} "
@@ -384,8 +390,9 @@ def tracked_gt(gt: dict, reference: dict[int, dict[int, int]], new: dict[int, di
     translated = {**gt, "objects": [{**item, "reference_id": in_reference.get(item["reference_id"], 0),
                                      "new_id": in_new.get(item["new_id"], 0)} for item in gt["objects"]]}
     for key, ids in (("added", in_new), ("hidden_in_reference", in_new), ("removed", in_reference),
-                     ("hidden_in_new", in_reference)):
-        translated[key] = sorted({ids[i] for i in gt[key] if i in ids})
+                     ("hidden_in_new", in_reference), ("covered_in_reference", in_new),
+                     ("covered_in_new", in_reference)):
+        translated[key] = sorted({ids[i] for i in gt.get(key, ()) if i in ids})
     return translated
 
 

@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
 """Open world over simulated scenes: scenes with objects added and removed (--open-seeds, `--add 3 --remove 3`)
-and scenes without (--closed-seeds, `--add 0 --remove 0`); simulate -> trainer (PointNet) -> the open-world
-evaluation, beside the same scene, model and votes run closed-world (no novelty rejection, as in the paper).
+and scenes without (--closed-seeds, `--add 0 --remove 0`), both with simulate's default covers (one object hidden
+in each trial); simulate -> trainer (PointNet) -> the open-world evaluation, beside the same scene, model and votes
+run closed-world (no novelty rejection, as in the paper).
 
 Prints per scene and pooled: success on the objects present in both trials (open vs closed world, per method),
-added and removed precision / recall / F1, moved-vs-unchanged accuracy, median displacement error, median
+added, removed and unseen precision / recall / F1, moved-vs-unchanged accuracy, median displacement error, median
 RTE / RRE and recall at (10 cm, 10 deg) over the moved objects.
 Example: .venv/bin/python scripts/benchmark_open_world.py --open-seeds 5101 5102 --closed-seeds 5201 5202
 """

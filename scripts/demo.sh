@@ -13,7 +13,7 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-$(
 started=$(date +%s)
 mkdir -p "$OUT/eval"
 
-echo "== 1/4 simulate (seed $SEED): two trials of 150 frames, 2 objects added and 2 removed between them -> $OUT/scene"
+echo "== 1/4 simulate (seed $SEED): two trials of 150 frames, 2 objects added and 2 removed between them, 1 hidden under a cover in each -> $OUT/scene"
 [ -f "$OUT/scene/gt.json" ] || $PY -m byenc_ros.cli.simulate --out "$OUT/scene" --seed "$SEED" --frames 150
 echo "== 2/4 trainer (PointNet, config/train_default.yaml) -> $OUT/model"
 [ -f "$OUT/model/bank.npz" ] || $PY -m byenc_ros.cli.trainer --bag "$OUT/scene/reference" --out "$OUT/model"

@@ -38,6 +38,7 @@ from byenc_ros.sim.simulator import (
     draw_lighting,
     simulate,
 )
+from byenc_ros.visibility import PlaceChecker
 
 SMALL = {"frames": 16, "width": 200, "height": 150, "num_objects": 12}
 GT_TAGS = {"near_duplicate", "near_duplicate_part", "near_duplicate_scale", "thin", "occluded"}
@@ -78,7 +79,8 @@ def bag_ids(simulated: Path) -> dict[str, dict[int, int]]:
 
 
 def test_gt_json_format(gt: dict) -> None:
-    assert set(gt) == {"format", "scene_seed", "objects", "added", "removed", "hidden_in_reference", "hidden_in_new"}
+    assert set(gt) == {"format", "scene_seed", "objects", "added", "removed", "hidden_in_reference", "hidden_in_new",
+                       "covered_in_reference", "covered_in_new"}
     assert gt["format"] == GT_FORMAT and gt["scene_seed"] == 11
     assert gt["objects"], "no object seen in both trials"
     for obj in gt["objects"]:
@@ -154,6 +156,37 @@ def test_added_and_removed_objects_are_labelled() -> None:
               and stats["new"].max_pixels.get(i, 0) >= MIN_SEEN_PIXELS
               and stats["reference"].max_pixels.get(i, 0) < MIN_SEEN_PIXELS}
     assert set(gt["hidden_in_reference"]) == hidden
+
+
+def test_covers_hide_an_object_in_one_trial_and_its_place_is_not_found_free() -> None:
+    """One object under a cover in the new trial (it stayed), one in the reference: no mask shows them there, gt
+    says which, and the place checks of the new trial find the covered object's old place not free while they
+    find a removed object's old place free (clouds back-projected from the reference masks)."""
+    config = SimConfig(5, frames=40, width=320, height=240, num_objects=10, add=0, remove=1, cover=2,
+                       realism=Realism.easy())
+    with SceneSimulator(config) as simulator:
+        frames = {trial: list(simulator.frames(trial)) for trial in TRIALS}
+        gt = simulator.ground_truth()
+        scene, ids = simulator.scene, simulator.instance_ids
+    (hidden_new,), (hidden_reference,), (removed,) = scene.covers["new"], scene.covers["reference"], scene.removed
+    assert hidden_new not in scene.moved and hidden_new in scene.poses["new"]
+    assert gt["covered_in_new"] == [ids["reference"][hidden_new]] == gt["hidden_in_new"]
+    assert gt["covered_in_reference"] == [ids["new"][hidden_reference]]
+    assert ids["new"][hidden_reference] in gt["hidden_in_reference"]
+    for trial, index in (("new", hidden_new), ("reference", hidden_reference)):
+        assert not any((frame.instances == ids[trial][index]).any() for frame in frames[trial])
+    clouds: dict[int, list[np.ndarray]] = {ids["reference"][i]: [] for i in (hidden_new, removed)}
+    for frame in frames["reference"]:
+        points, instance = world_points(frame)
+        for reference_id, parts in clouds.items():
+            parts.append(points[instance == reference_id])
+    checker = PlaceChecker({i: np.vstack(parts) for i, parts in clouds.items()})
+    for frame in frames["new"]:
+        checker.update(frame)
+    evidence = checker.evidence
+    assert evidence.occupied[ids["reference"][hidden_new]] >= checker.config.min_free_frames  # looked at
+    assert not evidence.removed(ids["reference"][hidden_new], checker.config)
+    assert evidence.removed(ids["reference"][removed], checker.config)
 
 
 def test_gt_motion_carries_an_object_from_its_reference_pose_to_its_new_one() -> None:

@@ -30,7 +30,8 @@ def summary(report: SimulationReport, out_dir: Path) -> str:
              f"-> {trial.path}" for trial in report.trials]
     lines.append(f"objects seen in both trials: {len(gt['objects'])} (moved {report.moved_count}), "
                  f"added {len(gt['added'])}, removed {len(gt['removed'])}, seen in one trial only "
-                 f"{len(gt['hidden_in_reference']) + len(gt['hidden_in_new'])}; tags: "
+                 f"{len(gt['hidden_in_reference']) + len(gt['hidden_in_new'])} (under a cover "
+                 f"{len(gt['covered_in_reference']) + len(gt['covered_in_new'])}); tags: "
                  + (", ".join(f"{tag} {n}" for tag, n in sorted(tags.items())) or "none"))
     lines.append(f"wrote {out_dir / 'gt.json'}")
     return "\n".join(lines)
@@ -40,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         from byenc_ros.sim.simulator import (
             DEFAULT_ADDED,
+            DEFAULT_COVERED,
             DEFAULT_DEPTH_NOISE_M,
             DEFAULT_REMOVED,
             TRIALS,
@@ -65,6 +67,10 @@ def main(argv: list[str] | None = None) -> int:
                         help=f"objects added in the new trial (default {DEFAULT_ADDED})")
     parser.add_argument("--remove", type=int, default=DEFAULT_REMOVED,
                         help=f"reference objects absent from the new trial (default {DEFAULT_REMOVED})")
+    parser.add_argument("--cover", type=int, default=DEFAULT_COVERED,
+                        help="objects of both trials hidden in one of them under a cover that no mask shows, "
+                             "alternately in the new trial (objects that stay in place) and in the reference "
+                             f"(default {DEFAULT_COVERED})")
     parser.add_argument("--depth-noise", type=float, default=DEFAULT_DEPTH_NOISE_M, metavar="SIGMA",
                         help=f"depth noise sigma at 1 m, grows as z^2 [m] (default {DEFAULT_DEPTH_NOISE_M})")
     parser.add_argument("--pose-source", choices=POSE_SOURCES, default="pose",
@@ -118,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
                           progress=not args.no_progress,
                           trial_format=TrialFormat(args.pose_source, args.color_format, args.depth_format,
                                                    args.mask_format),
-                          segmenter=segmenter)
+                          segmenter=segmenter, cover=args.cover)
     except ValueError as error:
         print(f"simulate: {error}", file=sys.stderr)
         return 2

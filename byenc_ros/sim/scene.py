@@ -28,6 +28,8 @@ DETAIL_SHAPES_M = ((0.02, 0.02, 0.005), (0.01, 0.01, 0.025), (0.025, 0.008, 0.00
 MIN_MOVE_M = 0.3  # a moved object ends at least this far from where it was
 NEAR_DUPLICATE_KINDS = ("part", "scale")  # copies told apart by an attached part / by their size alone
 SCALE_STEP = (1.15, 1.2)  # each member of a "scale" group is this much larger than the next
+COVER_GAP_M = 0.005  # a cover's wall stands this far outside the object's footprint circle, its top above the object
+COVER_COLOURS = ("dark_grey", "black", "wood")
 
 PALETTE: dict[str, tuple[float, float, float]] = {
     "white": (0.90, 0.90, 0.88),
@@ -352,7 +354,41 @@ class Scene:
     moved: set[int]
     added: set[int]
     removed: set[int]
+    covers: dict[str, dict[int, Cover]] = field(default_factory=lambda: {"reference": {}, "new": {}})
 
+
+@dataclass(frozen=True)
+class Cover:
+    """An upturned bin over an object in one trial: a closed cylinder standing on the object's support that no
+    mask shows (the segmenter does not know it), so that trial's camera never sees the object."""
+
+    x: float
+    y: float
+    z: float  # bottom
+    radius: float
+    height: float
+    colour: tuple[float, float, float]
+
+
+def cover_over(obj: SceneObject, pose: Pose, colour: tuple[float, float, float]) -> Cover:
+    return Cover(pose.x, pose.y, pose.z, obj.radius + COVER_GAP_M, obj.height + COVER_GAP_M, colour)
+
+
+def draw_covers(rng: np.random.Generator, objects: list[SceneObject], poses: dict[str, dict[int, Pose]],
+                common: list[int], moved: set[int], count: int) -> dict[str, dict[int, Cover]]:
+    """`count` objects of both trials under a cover in one of them, alternately the new trial (objects that stay
+    where they were: their place is looked at but hidden) and the reference trial; fewer when too few objects."""
+    covers: dict[str, dict[int, Cover]] = {"reference": {}, "new": {}}
+    candidates = {"new": [i for i in common if i not in moved], "reference": list(common)}
+    for turn in range(count):
+        trial = ("new", "reference")[turn % 2]
+        free = [i for i in candidates[trial] if all(i not in chosen for chosen in covers.values())]
+        if not free:
+            continue
+        index = int(rng.choice(free))
+        colour = jitter_colour(rng, PALETTE[COVER_COLOURS[int(rng.integers(len(COVER_COLOURS)))]])
+        covers[trial][index] = cover_over(objects[index], poses[trial][index], colour)
+    return covers
 
 def jitter_colour(rng: np.random.Generator, rgb: tuple[float, float, float]) -> tuple[float, float, float]:
     """Slight shade jitter: common brightness +-7 %, per channel +-0.02."""
@@ -552,18 +588,19 @@ def make_objects(factory: ObjectFactory, count: int, near_duplicates: bool,
 
 def generate_scene(rng: np.random.Generator, num_objects: int | None = None, move_fraction: float = 0.5,
                    add: int = 0, remove: int = 0, palette: bool = True,
-                   near_duplicates: bool = True) -> Scene:
-    """Room, furniture, reference objects, and the new trial's changes (moved, added, removed).
+                   near_duplicates: bool = True, cover: int = 0) -> Scene:
+    """Room, furniture, reference objects, the new trial's changes (moved, added, removed) and `cover` objects
+    hidden under a cover in one of the trials (see draw_covers).
 
-    Room, object choice, colours, layout and near-duplicate kinds draw from separate streams of `rng`, so the
-    palette option changes colours only.
+    Room, object choice, colours, layout, near-duplicate kinds and covers draw from separate streams of `rng`, so
+    the palette option changes colours only and the covers change nothing else.
     """
     if not 0.0 <= move_fraction <= 1.0:
         raise ValueError(f"move fraction {move_fraction} outside [0, 1]")
-    room_rng, object_rng, colour_rng, rng, kind_rng = rng.spawn(5)
+    room_rng, object_rng, colour_rng, rng, kind_rng, cover_rng = rng.spawn(6)
     count = int(object_rng.integers(15, 31)) if num_objects is None else int(num_objects)
-    if count < 1 or remove > count or add < 0 or remove < 0:
-        raise ValueError(f"cannot remove {remove} / add {add} with {count} objects")
+    if count < 1 or remove > count or add < 0 or remove < 0 or cover < 0:
+        raise ValueError(f"cannot remove {remove} / add {add} / cover {cover} with {count} objects")
     inner_half = (float(room_rng.uniform(1.5, 1.8)), float(room_rng.uniform(1.2, 1.5)))
     room_half = (inner_half[0] + 1.5, inner_half[1] + 1.5)
     floor_name = ["wood", "light_grey", "dark_grey"][int(room_rng.integers(3))]
@@ -608,5 +645,7 @@ def generate_scene(rng: np.random.Generator, num_objects: int | None = None, mov
             new_poses[len(objects)] = pose
             added.add(len(objects))
             objects.append(candidate)
-    return Scene(room_half, inner_half, floor_colour, wall_colours, furniture, objects,
-                 {"reference": reference_poses, "new": new_poses}, moved, added, removed)
+    poses = {"reference": reference_poses, "new": new_poses}
+    covers = draw_covers(cover_rng, objects, poses, common, moved, cover)
+    return Scene(room_half, inner_half, floor_colour, wall_colours, furniture, objects, poses, moved, added,
+                 removed, covers)

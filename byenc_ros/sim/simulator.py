@@ -1,13 +1,14 @@
 """Pybullet simulator of a pair of exploration trials (reference, new) of one room, with ground truth.
 
-A camera loops around the room's inner region at 0.8-1.6 m height looking at the furniture and
-objects; every frame gives RGB, metric depth, an instance mask, the pinhole K and the pose of the
-optical frame (x right, y down, z forward) in the world. Between the trials a fraction of the objects
-moves, some are added or removed, and the camera follows a new trajectory. Realism options (each can
-be turned off): household palette colours, near-duplicate groups, a lighting and exposure/white
-balance change between the trials, depth noise growing with distance, jittered mask borders. A segmenter
-model (off by default) turns the instance image into what a per-frame segmenter gives: masks merged, split or
-missed now and then, labels that change from frame to frame; gt.json then records each label's true ids.
+A camera loops around the room's inner region at 0.8-1.6 m height looking at the furniture and objects; every
+frame gives RGB, metric depth, an instance mask, the pinhole K and the pose of the optical frame (x right, y
+down, z forward) in the world. Between the trials a fraction of the objects moves, some are added or removed,
+some are hidden in one trial under a cover that no mask shows, and the camera follows a new trajectory.
+Realism options (each can be turned off): household palette colours, near-duplicate groups, a lighting and
+exposure/white balance change between the trials, depth noise growing with distance, jittered mask borders. A
+segmenter model (off by default) turns the instance image into what a per-frame segmenter gives: masks merged,
+split or missed now and then, labels that change from frame to frame; gt.json then records each label's true
+ids.
 
 Rendering uses pybullet's TinyRenderer in DIRECT mode (CPU, no display), one client per simulator.
 gt.json positions are centres of each object's world-axis-aligned visual bounding box.
@@ -34,6 +35,7 @@ from byenc_ros.evaluation import GT_FORMAT
 from byenc_ros.frames import Frame
 from byenc_ros.sim.scene import (
     DATA_DIR,
+    Cover,
     Pose,
     Scene,
     SceneObject,
@@ -44,6 +46,7 @@ from byenc_ros.sim.scene import (
 
 TRIALS = ("reference", "new")
 DEFAULT_ADDED = DEFAULT_REMOVED = 2  # the default scene is an open world: objects come and go between the trials
+DEFAULT_COVERED = 2  # and hides objects under a cover in one of the trials (one in each)
 DEFAULT_DEPTH_NOISE_M = 0.0015  # depth noise sigma at 1 m; sigma(z) = DEPTH_NOISE * z^2 (Kinect-like)
 VERTICAL_FOV_DEG = 50.0
 NEAR_M, FAR_M = 0.05, 12.0
@@ -110,6 +113,7 @@ class SimConfig:
     num_objects: int | None = None  # None: 15-30 drawn from the seed
     realism: Realism = field(default_factory=Realism)
     segmenter: Segmenter = field(default_factory=Segmenter)
+    cover: int = DEFAULT_COVERED
 
 
 @dataclass(frozen=True)
@@ -340,7 +344,7 @@ class SceneSimulator:
         realism = config.realism
         self.scene = generate_scene(np.random.default_rng(scene_seed), config.num_objects,
                                     config.move_fraction, config.add, config.remove, realism.palette,
-                                    realism.near_duplicates)
+                                    realism.near_duplicates, config.cover)
         trajectory_rng = np.random.default_rng(trajectory_seed)
         self.trajectories = {trial: camera_trajectory(trajectory_rng, self.scene, config.frames)
                              for trial in TRIALS}
@@ -358,7 +362,7 @@ class SceneSimulator:
         self._texture_dir = tempfile.TemporaryDirectory(prefix="byenc_sim_")
         self.client = pybullet.connect(pybullet.DIRECT)
         self._textures: dict[str, int] = {}
-        self._bodies: dict[int, int] = {}  # body id -> object index
+        self._bodies: dict[int, int] = {}  # body id -> object index, -1 for a cover (no mask)
         self._build_room()
 
     def _draw_instance_ids(self, rng: np.random.Generator) -> dict[str, dict[int, int]]:
@@ -430,13 +434,23 @@ class SceneSimulator:
             part = self._box(centre, np.asarray(obj.detail.half_extents), obj.detail.colour, pose.yaw)
             self._bodies[part] = index
 
+    def _add_cover(self, cover: Cover) -> None:
+        shape = pybullet.createVisualShape(pybullet.GEOM_CYLINDER, radius=cover.radius, length=cover.height,
+                                           rgbaColor=[*cover.colour, 1.0], physicsClientId=self.client)
+        body = pybullet.createMultiBody(0.0, -1, shape, basePosition=[cover.x, cover.y, cover.z + cover.height / 2],
+                                        physicsClientId=self.client)
+        self._bodies[body] = -1
+
     def _stage(self, trial: str) -> np.ndarray:
-        """Put the trial's objects into the world; returns the body-id -> label (object index + 1) table."""
+        """Put the trial's objects and covers into the world; returns the body-id -> label table (object index
+        + 1; 0 for a cover, which no mask shows)."""
         for body in self._bodies:
             pybullet.removeBody(body, physicsClientId=self.client)
         self._bodies = {}
         for index in sorted(self.scene.poses[trial]):
             self._add_object(index, self.scene.objects[index], trial)
+        for cover in self.scene.covers[trial].values():
+            self._add_cover(cover)
         table = np.zeros(max(self._bodies) + 1 if self._bodies else 1, np.int32)
         for body, index in self._bodies.items():
             table[body] = index + 1
@@ -529,7 +543,9 @@ class SceneSimulator:
         new trial (world-frame `translation`, `yaw_deg` about world z). Ids seen in one trial only: `added`
         (new ids of objects added in the new trial), `removed` (reference ids of objects taken away),
         `hidden_in_reference` / `hidden_in_new` (objects in both trials that one trajectory never shows:
-        new ids seen only in the new trial / reference ids seen only in the reference trial). Every id with
+        new ids seen only in the new trial / reference ids seen only in the reference trial);
+        `covered_in_reference` / `covered_in_new`: those of them under a cover in that trial (new ids / reference
+        ids; a cover hides nearly always, so these are in the hidden lists, unless a frame saw under it). Every id with
         a mask of >= MIN_SEEN_PIXELS is in exactly one place (visibility counts the true masks, before the
         segmenter model). With the segmenter model active, `segmenter` holds its options and `frame_labels`
         what each output label is made of: trial -> stamp_ns -> label -> true id -> pixels (keys as strings)."""
@@ -565,6 +581,8 @@ class SceneSimulator:
             "removed": sorted(reference_ids[i] for i in only_reference & self.scene.removed),
             "hidden_in_reference": sorted(new_ids[i] for i in only_new - self.scene.added),
             "hidden_in_new": sorted(reference_ids[i] for i in only_reference - self.scene.removed),
+            "covered_in_reference": sorted(new_ids[i] for i in self.scene.covers["reference"]),
+            "covered_in_new": sorted(reference_ids[i] for i in self.scene.covers["new"]),
         }
         if self.config.segmenter.active:
             gt["segmenter"] = asdict(self.config.segmenter)
@@ -615,13 +633,14 @@ def simulate(out_dir: Path, seed: int, *, frames: int = 300, width: int = 640, h
              move_fraction: float = 0.5, add: int = DEFAULT_ADDED, remove: int = DEFAULT_REMOVED,
              depth_noise: float = DEFAULT_DEPTH_NOISE_M, realism: Realism | None = None,
              num_objects: int | None = None, progress: bool = False,
-             trial_format: TrialFormat = TrialFormat(), segmenter: Segmenter | None = None) -> SimulationReport:
+             trial_format: TrialFormat = TrialFormat(), segmenter: Segmenter | None = None,
+             cover: int = DEFAULT_COVERED) -> SimulationReport:
     """Write out_dir/reference/ and out_dir/new/ trial bags (recorded as trial_format says) and out_dir/gt.json
     (see SceneSimulator.ground_truth); masks as the segmenter model makes them (default: none, true masks);
     with progress, a progress bar per trial on stderr."""
     config = SimConfig(seed, frames, width, height, move_fraction, add, remove, depth_noise, num_objects,
                        realism if realism is not None else Realism(),
-                       segmenter if segmenter is not None else Segmenter())
+                       segmenter if segmenter is not None else Segmenter(), cover)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     reports = []
