@@ -12,6 +12,7 @@ import pytest
 
 from byenc_ros.association import AssociationState, ScoreMatrix
 from byenc_ros.bank import MemoryBank
+from byenc_ros.evaluation import open_world_scores
 from byenc_ros.frames import Frame
 from byenc_ros.methods import method_assignment, parse_method
 from byenc_ros.novelty import calibrate_novelty, novelty_score
@@ -19,6 +20,8 @@ from byenc_ros.open_world import (
     DEFAULT_MIN_COLOUR,
     DEFAULT_MIN_OVERLAP,
     MIN_GREY_WORLD_CLOUDS,
+    ChangeReport,
+    ObjectChange,
     PairRegistrations,
     describe_changes,
     fit_quality,
@@ -224,6 +227,28 @@ def test_change_report_and_payload_say_moved_unchanged_added_removed_and_unseen(
     assert payload["removed_reference_ids"] == [4] and payload["unseen_reference_ids"] == []
     unmatched = {*payload["removed_reference_ids"], *payload["unseen_reference_ids"]}
     assert set(payload["unmatched_reference_ids"]) == unmatched
+
+
+def test_open_world_scores_count_added_removed_and_unseen_against_gt():
+    """gt: 10 is reference 1, 13 added, 14 hidden from the reference trajectory; 4 removed, 5 still there but
+    unseen. Calling 5 removed is a false "removed" and a missed "unseen"."""
+    state = AssociationState([1, 4, 5])
+    state.add_votes(10, [1] * 4, [0.1] * 4)
+    assignment = state.assign()
+    gt = {"objects": [{"new_id": 10, "reference_id": 1, "moved": False, "reference_position": [0.0, 0.0, 0.0],
+                       "new_position": [0.0, 0.0, 0.0], "motion": {"translation": [0.0, 0.0, 0.0], "yaw_deg": 0.0},
+                       "symmetry_yaws_deg": [0.0]}],
+          "added": [13], "hidden_in_reference": [14], "removed": [4], "hidden_in_new": [5]}
+    centre = np.zeros(3)
+    objects = {10: ObjectChange(10, 1, "unchanged", centre, centre, None, None),
+               **{n: ObjectChange(n, None, "added", centre, None, None, 2.0) for n in (13, 14)}}
+    wrong = open_world_scores(gt, assignment, ChangeReport(objects, (4, 5), ()), "bye")
+    assert (wrong.added.tp, wrong.added.fp, wrong.added.fn) == (2, 0, 0)
+    assert (wrong.removed.tp, wrong.removed.fp, wrong.removed.fn) == (1, 1, 0)
+    assert (wrong.unseen.tp, wrong.unseen.fp, wrong.unseen.fn) == (0, 0, 1)
+    right = open_world_scores(gt, assignment, ChangeReport(objects, (4,), (5,)), "bye")
+    assert right.removed.f1 == right.unseen.f1 == right.added.f1 == 1.0
+    assert (right.moved_correct, right.moved_total) == (1, 1)
 
 
 def test_place_checks_payload_round_trips_and_bad_ones_are_rejected():
