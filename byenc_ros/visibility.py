@@ -35,6 +35,7 @@ class PlaceCheckConfig:
     free_fraction: float = 0.6
     occupied_fraction: float = 0.3
     raised_fraction: float = 0.5  # of the unmasked surface points: above the support, something unsegmented is there
+    raised_m: float = 0.015  # a measured point this high over the bottom of the old cloud is not on the support
     min_free_frames: int = 3
     max_points: int = 400  # points per reference cloud that are projected (a fixed subsample)
     depth_min_m: float = 0.1
@@ -97,14 +98,13 @@ class PlaceChecker:
     def __init__(self, reference_clouds: Mapping[int, np.ndarray], config: PlaceCheckConfig = PlaceCheckConfig()):
         self.config = config
         rng = np.random.default_rng(0)
-        self._points, self._raised = {}, {}
+        self._points, self._bottom = {}, {}
         for reference_id, cloud in reference_clouds.items():
             xyz = np.asarray(cloud[:, :3], np.float64)
             if len(xyz) > config.max_points:
                 xyz = xyz[np.sort(rng.choice(len(xyz), config.max_points, replace=False))]
             self._points[int(reference_id)] = xyz
-            # points higher over the cloud's bottom than the depth margin: the support cannot be at their depth
-            self._raised[int(reference_id)] = xyz[:, 2] - np.percentile(xyz[:, 2], 2) > config.margin_m
+            self._bottom[int(reference_id)] = float(np.percentile(xyz[:, 2], 2))  # where its support was
         self.evidence = PlaceEvidence()
         self.frames = 0
 
@@ -121,13 +121,13 @@ class PlaceChecker:
             ahead = (z > config.depth_min_m) & (z < config.depth_max_m)
             if not ahead.any():
                 continue
-            camera, z, raised = camera[ahead], z[ahead], self._raised[reference_id][ahead]
+            camera, z = camera[ahead], z[ahead]
             u = np.floor(K[0, 0] * camera[:, 0] / z + K[0, 2]).astype(np.int64)
             v = np.floor(K[1, 1] * camera[:, 1] / z + K[1, 2]).astype(np.int64)
             inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
             if inside.sum() < config.min_points:
                 continue
-            v, u, z, raised = v[inside], u[inside], z[inside], raised[inside]
+            v, u, z, camera = v[inside], u[inside], z[inside], camera[inside]
             measured = frame.depth_m[v, u]
             valid = np.isfinite(measured) & (measured > 0)
             free = int((valid & (measured > z + config.margin_m)).sum())
@@ -142,8 +142,12 @@ class PlaceChecker:
                 labels = frame.instances[v[at_surface], u[at_surface]]
                 values, counts = np.unique(labels, return_counts=True)
                 new_id = int(values[np.argmax(counts)])
-                if new_id == 0 and raised[at_surface][labels == 0].mean() >= config.raised_fraction:
-                    new_id = None
+                if new_id == 0:
+                    unmasked = np.flatnonzero(at_surface)[labels == 0]
+                    # the measured points, on the rays of the old surface points: how high over the support
+                    heights = (camera[unmasked] * (measured[unmasked] / z[unmasked])[:, None]) @ R[2] + t[2]
+                    if np.mean(heights - self._bottom[reference_id] > config.raised_m) >= config.raised_fraction:
+                        new_id = None
                 verdicts[reference_id] = ("occupied", new_id)
         return verdicts
 

@@ -154,6 +154,46 @@ def test_an_old_place_seen_through_is_free_a_surface_there_occupied_and_out_of_v
     assert PlaceEvidence.from_payload(unmasked.evidence.to_payload()) == unmasked.evidence
 
 
+def floor_frame(boxes: list[tuple[np.ndarray, np.ndarray]]) -> Frame:
+    """A camera 1 m above the floor (z = 0) looking down at 45 degrees at (1, 0, 0); depth ray-cast per pixel onto
+    the floor and onto unmasked axis-aligned boxes (centre, half extents)."""
+    height, width = 120, 160
+    K = np.array([[150.0, 0.0, width / 2], [0.0, 150.0, height / 2], [0.0, 0.0, 1.0]])
+    eye, forward = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, -1.0]) / math.sqrt(2)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = np.stack([right, -np.cross(right, forward), forward], axis=1), eye
+    v, u = np.mgrid[0:height, 0:width] + 0.5
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1) @ T[:3, :3].T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        depth = np.where(rays[..., 2] < 0, -eye[2] / rays[..., 2], np.inf)  # optical z = 1 per unit of ray
+        for centre, half in boxes:
+            first, second = (centre - half - eye) / rays, (centre + half - eye) / rays
+            near, far = np.minimum(first, second).max(axis=-1), np.maximum(first, second).min(axis=-1)
+            depth = np.where((near <= far) & (near > 0) & (near < depth), near, depth)
+    return Frame(0, np.zeros((height, width, 3), np.uint8), depth.astype(np.float32),
+                 np.zeros((height, width), np.int32), K, T)
+
+
+def test_an_unmasked_cover_over_a_tall_thin_object_is_not_taken_for_the_floor_it_stood_on():
+    """A domino 5.2 cm tall, its old cloud the face the camera saw: fewer than half of its points stand higher over
+    its bottom than the depth margin, but most of the measured surface of a cover over it does: occupied by
+    something unsegmented. With the cover gone, the floor shows through: removed."""
+    centre, half = np.array([1.0, 0.0, 0.026]), np.array([0.013, 0.013, 0.026])
+    domino = box_surface(centre, half, 2400, (0.9, 0.9, 0.9))
+    domino = domino[np.isclose(domino[:, 0], centre[0] - half[0])]  # the face towards the camera
+    config = PlaceCheckConfig()
+    assert np.mean(domino[:, 2] > config.margin_m) < config.raised_fraction
+    covered, taken = PlaceChecker({1: domino}), PlaceChecker({1: domino})
+    cover = floor_frame([(centre + [0.0, 0.0, 0.0025], half + 0.005)])
+    assert covered.frame_verdicts(cover) == {1: ("occupied", None)}
+    for _ in range(config.min_free_frames):
+        covered.update(cover)
+        taken.update(floor_frame([]))
+    assert not covered.evidence.removed(1, config) and taken.evidence.removed(1, config)
+
+
 def clustered_bank(seed: int = 0) -> tuple[MemoryBank, np.ndarray]:
     """Six objects, 60 observations each: unit embeddings around one centre per object; one more centre."""
     rng = np.random.default_rng(seed)
