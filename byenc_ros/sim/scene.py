@@ -390,6 +390,7 @@ def draw_covers(rng: np.random.Generator, objects: list[SceneObject], poses: dic
         covers[trial][index] = cover_over(objects[index], poses[trial][index], colour)
     return covers
 
+
 def jitter_colour(rng: np.random.Generator, rgb: tuple[float, float, float]) -> tuple[float, float, float]:
     """Slight shade jitter: common brightness +-7 %, per channel +-0.02."""
     shade = rng.uniform(0.93, 1.07)
