@@ -84,7 +84,8 @@ def assign(
     novel = novel_ids(trial.state, novelty)
     if registrations is None:
         return method_assignment(parsed, trial.state, other, weight, novel)
-    return verified_assignment(parsed, trial.state, other, weight, novel, registrations)
+    return verified_assignment(parsed, trial.state, other, weight, novel, registrations,
+                               hidden=trial.places.evidence.hidden_in_place(trial.places.config))
 
 
 def trial_registrations(trial: TrialAssociation, reference_clouds: dict[int, np.ndarray]) -> PairRegistrations:

@@ -50,6 +50,9 @@ IN_PLACE_MAX_M = 0.05
 # pairs with at least this vote share are registered, and their share weighted by how well their clouds fit
 MIN_FIT_SHARE = 0.05
 MIN_FIT_QUALITY = 1e-3  # a registered pair keeps a positive share, however poor its fit
+# and the weight is the fit quality to this power (dev scenes 7601-7610, 8111-8115, 8211-8215, 378 objects: `bye`
+# 367 right with the power 1, 369 with 1.5, 370 with 2 and 3, no scene losing an object)
+FIT_WEIGHT_EXPONENT = 2.0
 
 
 @dataclass(frozen=True)
@@ -129,15 +132,16 @@ class PairRegistrations:
         return None if new is None or reference is None else float(bhattacharyya(new[None], reference[None])[0, 0])
 
     def misfit(self, new_id: int, reference_id: int, state: AssociationState,
-               min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
+               min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR,
+               partial_view_min_share: float = PARTIAL_VIEW_MIN_SHARE) -> bool:
         """Whether the pair's clouds show another object: their colours agree less than min_colour, or they cover
         each other less than min_overlap (another shape or size) and the new cloud is no partial view of the
-        reference one backed by PARTIAL_VIEW_MIN_SHARE of new_id's votes in `state` (`is_partial_view`). False
+        reference one backed by partial_view_min_share of new_id's votes in `state` (`is_partial_view`). False
         when a cloud is missing or small."""
         motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
         misshapen = (motion is not None and motion.overlap < min_overlap
                      and not (is_partial_view(motion)
-                              and state.vote_share(new_id, reference_id) >= PARTIAL_VIEW_MIN_SHARE))
+                              and state.vote_share(new_id, reference_id) >= partial_view_min_share))
         return misshapen or (colour is not None and colour < min_colour)
 
 
@@ -167,7 +171,9 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
                      min_overlap: float = DEFAULT_MIN_OVERLAP) -> dict[int, int]:
     """New instances found standing where a reference object stood, their clouds fitting (no
     `PairRegistrations.misfit`, registered motion <= IN_PLACE_MAX_M) and at least one of their votes for it: new id
-    -> reference id. A reference object fitted in place by two new instances, or a new instance fitting two, keeps
+    -> reference id. In its old place a partial view (`is_partial_view`) fits with any share of the votes (scene
+    7601: an unmoved, half-occluded lego seen in 4 frames, 10 % of its votes for itself, fitness 1.00, coverage
+    0.82). A reference object fitted in place by two new instances, or a new instance fitting two, keeps
     the better overlap. The vote: a moved flat jenga block landed where a flat object of another shape had stood and
     fitted it (fresh scene 5804, overlap 0.95, 3.9 cm) with none of its 1470 votes for it; on 41 other scenes every
     right in-place pair had at least 5 votes."""
@@ -184,7 +190,7 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
                 continue  # no vote for it, or too far (partial views shift centroids, hence 4x)
             motion = registrations.motion(new_id, reference_id)
             if (motion is not None
-                    and not registrations.misfit(new_id, reference_id, state, min_overlap)
+                    and not registrations.misfit(new_id, reference_id, state, min_overlap, partial_view_min_share=0.0)
                     and motion.moved_distance(reference_centre) <= IN_PLACE_MAX_M):
                 fits.append((motion.overlap, new_id, reference_id))
     matches: dict[int, int] = {}
@@ -201,19 +207,19 @@ def fit_quality(motion: RigidMotion) -> float:
 
 def fit_weighted_shares(state: AssociationState, registrations: PairRegistrations,
                         min_share: float = MIN_FIT_SHARE) -> ScoreMatrix:
-    """A_BYE with every vote share of at least min_share multiplied by its pair's `fit_quality` (pairs that cannot
-    be registered, or with smaller shares, as they are). Two new instances that vote for one reference object
-    with near-equal shares are told apart by which cloud fits it: fresh scene 5501, an added look-alike of a
-    lego took the lego's id with 0.96 of its votes against the moved lego's 0.91, while the lego fits its
-    reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs 0.70 cm); with the weights it keeps its id, and
-    on 34 other scenes (dev, fresh and 320x240) and 25 fresh ones no assignment changed."""
+    """A_BYE with every vote share of at least min_share multiplied by its pair's `fit_quality` to the power
+    FIT_WEIGHT_EXPONENT (pairs that cannot be registered, or with smaller shares, as they are). Two new instances
+    that vote for one reference object with near-equal shares are told apart by which cloud fits it: fresh scene
+    5501, an added look-alike of a lego took the lego's id with 0.96 of its votes against the moved lego's 0.91,
+    while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs 0.70 cm); with the weights
+    it keeps its id."""
     shares = state.probabilities()
     weighted = shares.scores.copy()
     for row, new_id in enumerate(shares.new_ids.tolist()):
         for col in np.flatnonzero(weighted[row] >= min_share):
             motion = registrations.motion(new_id, int(shares.reference_ids[col]))
             if motion is not None:
-                weighted[row, col] *= fit_quality(motion)
+                weighted[row, col] *= fit_quality(motion) ** FIT_WEIGHT_EXPONENT
     return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
 
 
@@ -229,7 +235,8 @@ def _with_matches(assignment: Assignment, matches: Mapping[int, int]) -> Assignm
 
 def verified_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None, weight: float,
                         novel: frozenset[int], registrations: PairRegistrations,
-                        min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4) -> Assignment:
+                        min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4,
+                        hidden: frozenset[int] = frozenset()) -> Assignment:
     """The method's assignment, with the geometric check of each match: a pair whose clouds do not cover each
     other (registration overlap below min_overlap: another shape or size; unless the new cloud is a partial view of
     the reference one, backed by most of its votes) or whose colours do not agree
@@ -242,10 +249,14 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     Hungarian). Nor is a new instance novel whose cloud fits the reference object most of its votes are for
     (`fits_majority`): the shapes and colours outweigh the embedding distance (scene 7602: a teddy, 56 % of its
     votes for itself, a partial view of its reference cloud, colour 0.99, novelty score 1.15x the threshold).
+    Nor does a reference object in `hidden` (`PlaceEvidence.hidden_in_place`: its old place shows something no mask
+    claims, a cover or an object the segmenter missed) take a new instance that is not in its place: it is most
+    likely still there (scenes 7609, 8212, 8213: a moved look-alike took the id of the object covered in the new
+    trial, with 46-62 % of its votes).
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
     object, the one whose cloud fits it better takes it."""
     in_place = in_place_matches(state, registrations, min_overlap)
-    taken = set(in_place.values())
+    taken = set(in_place.values()) | set(hidden)
     pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
               if (n in in_place or r in taken) and in_place.get(n) != r}
     novel = frozenset(n for n in novel - set(in_place) if not fits_majority(state, registrations, n, min_overlap))

@@ -14,6 +14,12 @@ support (most of those points more than `margin_m` over the cloud's bottom, worl
 there, so something the segmenter missed does, and the frame counts as occupied (in no `occupied_by` count).
 An unmatched reference object is removed when at least `min_free_frames` frames found its place free (so
 counted) and more frames found it free than occupied; otherwise it is unseen.
+A reference object is *hidden in place* when at least `min_hidden_frames` frames, and `hidden_fraction` of all the
+frames that showed its place, found such an unmasked surface above its support there: something no mask claims
+stands where it stood, in nearly every view (under a cover, or missed by the segmenter), so it is most likely still
+there, and no new instance elsewhere takes its id (byenc_ros.open_world.verified_assignment). Dev scenes 7601-7610
+and 8111-8115 / 8211-8215: every object covered in the new trial 0.99-1.00 of its frames, every other object at
+most 0.40.
 """
 
 from __future__ import annotations
@@ -37,6 +43,8 @@ class PlaceCheckConfig:
     raised_fraction: float = 0.5  # of the unmasked surface points: above the support, something unsegmented is there
     raised_m: float = 0.015  # a measured point this high over the bottom of the old cloud is not on the support
     min_free_frames: int = 3
+    min_hidden_frames: int = 3
+    hidden_fraction: float = 0.8  # of the frames that showed the old place: unmasked surface above the support
     max_points: int = 400  # points per reference cloud that are projected (a fixed subsample)
     depth_min_m: float = 0.1
     depth_max_m: float = 6.0
@@ -58,6 +66,17 @@ class PlaceEvidence:
                      if new_id in others or new_id == 0)
         free, occupied = self.free[reference_id] + filled, self.occupied[reference_id] - filled
         return free >= config.min_free_frames and free > occupied
+
+    def hidden_in_place(self, config: PlaceCheckConfig) -> frozenset[int]:
+        """Reference ids whose old place nearly every frame found occupied by an unmasked surface above the
+        support (see the module docstring)."""
+        hidden = set()
+        for reference_id, occupied in self.occupied.items():
+            unmasked = occupied - sum(self.occupied_by.get(reference_id, {}).values())
+            shown = occupied + self.free[reference_id]
+            if unmasked >= config.min_hidden_frames and unmasked >= config.hidden_fraction * shown:
+                hidden.add(int(reference_id))
+        return frozenset(hidden)
 
     def add(self, reference_id: int, verdict: str, new_id: int | None = 0) -> None:
         if verdict == "free":

@@ -19,6 +19,7 @@ from byenc_ros.novelty import calibrate_novelty, novelty_score
 from byenc_ros.open_world import (
     DEFAULT_MIN_COLOUR,
     DEFAULT_MIN_OVERLAP,
+    FIT_WEIGHT_EXPONENT,
     MIN_GREY_WORLD_CLOUDS,
     ChangeReport,
     ObjectChange,
@@ -427,6 +428,41 @@ def test_an_object_fitting_another_objects_old_place_without_a_vote_for_it_is_no
     assert in_place_matches(state, registrations) == {10: 1}
 
 
+def test_a_partial_view_in_its_old_place_keeps_its_id_with_few_of_its_votes():
+    # the new trial saw the unmoved L shape from one side only, and most of its few votes went to a cube elsewhere
+    seen = L_SHAPE[L_SHAPE[:, 1] < 2.04]
+    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    registrations = PairRegistrations({10: seen}, {1: L_SHAPE, 2: cube})
+    motion = registrations.motion(10, 1)
+    assert motion.overlap < DEFAULT_MIN_OVERLAP and is_partial_view(motion)
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1] + [2] * 9)
+    assert in_place_matches(state, registrations) == {10: 1}
+    assert verified_assignment(parse_method("bye"), state, None, 1.0, frozenset(), registrations).matches == {10: 1}
+    moved_away = PairRegistrations({10: moved(seen, yaw_motion(50.0, (0.5, -1.0, 0.0)))}, {1: L_SHAPE, 2: cube})
+    assert in_place_matches(state, moved_away) == {}  # elsewhere, a partial view needs most of its votes
+
+
+def test_an_object_hidden_in_its_old_place_keeps_its_id_from_a_moved_look_alike():
+    config, evidence = PlaceCheckConfig(), PlaceEvidence()
+    for _ in range(5):
+        evidence.add(1, "occupied", None)  # an unmasked surface above 1's support: a cover over it
+        evidence.add(2, "occupied", 11)  # instance 11 stands where 2 stood
+        evidence.add(3, "free")
+    for _ in range(config.min_hidden_frames):
+        evidence.add(2, "occupied", None)
+        evidence.add(3, "occupied", None)  # 3 of 8 frames: too few to say something hides there
+    assert evidence.hidden_in_place(config) == {1}
+    twin = moved(L_SHAPE, yaw_motion(0.0, (2.0, 0.0, 0.0)))
+    state = AssociationState([1, 2])
+    state.add_votes(10, [1] * 6 + [2] * 4)  # 10 is the twin 2, moved: the encoder cannot tell 1 from 2
+    registrations = PairRegistrations({10: moved(twin, yaw_motion(70.0, (-1.0, 1.0, 0.0)))}, {1: L_SHAPE, 2: twin})
+    bye = parse_method("bye")
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).matches == {10: 1}
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations,
+                               hidden=evidence.hidden_in_place(config)).matches == {10: 2}
+
+
 def test_of_two_instances_with_near_equal_shares_for_one_object_the_better_fitting_cloud_takes_it():
     centre = L_SHAPE[:, :3].mean(axis=0)
     look_alike = np.hstack([(L_SHAPE[:, :3] - centre) * 1.1 + centre, L_SHAPE[:, 3:]])  # 10 % larger, same colour
@@ -444,7 +480,7 @@ def test_of_two_instances_with_near_equal_shares_for_one_object_the_better_fitti
     assert fit_quality(right) > fit_quality(wrong)
     weighted = fit_weighted_shares(state, registrations)
     shares = state.probabilities()
-    assert weighted.scores[0, 0] == pytest.approx(0.9 * fit_quality(right))
+    assert weighted.scores[0, 0] == pytest.approx(0.9 * fit_quality(right) ** FIT_WEIGHT_EXPONENT)
     assert weighted.scores[1, 1] == shares.scores[1, 1]  # 1 / 30: below the share that is registered
     verified = verified_assignment(bye, state, None, 1.0, frozenset(), registrations)
     assert verified.reference_of(10) == 1 and verified.reference_of(11) != 1

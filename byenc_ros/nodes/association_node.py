@@ -59,7 +59,7 @@ from byenc_ros.open_world import (
 from byenc_ros.ros_messages import association_markers
 from byenc_ros.scene_model import BANK_NAME, ReferenceScene
 from byenc_ros.scores import ScoreProviderError
-from byenc_ros.visibility import PlaceEvidence
+from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
 from byenc_ros.wire import (
     ASSOCIATIONS_TOPIC,
     FINALIZE_SERVICE,
@@ -349,7 +349,8 @@ class AssociationNode(Node):
             novel = novel_ids(state, self.novelty)
             registrations = PairRegistrations(self.new_clouds, self.reference_clouds)
             assignment = (verified_assignment(self.method, state, self.other, self.params.weight, novel,
-                                              registrations) if final and self.params.novelty
+                                              registrations, hidden=self.evidence.hidden_in_place(PlaceCheckConfig()))
+                          if final and self.params.novelty
                           else method_assignment(self.method, state, self.other, self.params.weight, novel))
             changes = (describe_changes(state, assignment, registrations, self.evidence,
                                         self.params.moved_threshold_m) if final else None)
