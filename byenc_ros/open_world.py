@@ -47,6 +47,11 @@ MIN_GREY_WORLD_CLOUDS = 5
 # a new instance whose cloud fits a reference object's where that object stood (registered motion at most this)
 # is that object (dev scenes: unmoved objects' motion <= 1.3 cm, moved objects' >= 28 cm)
 IN_PLACE_MAX_M = 0.05
+# and its cloud may fit it less closely there: overlap at least IN_PLACE_MIN_OVERLAP, with colours agreeing at least
+# IN_PLACE_MIN_COLOUR (true in-place pairs below the overlap bar on 32 cached scenes: overlap 0.64-0.85, colours
+# 0.98-1.00; the one other object voting for an old place it stood at: overlap 0.72, colours 0.80)
+IN_PLACE_MIN_OVERLAP = 0.7
+IN_PLACE_MIN_COLOUR = 0.9
 # pairs with at least this vote share are registered, and their share weighted by how well their clouds fit
 MIN_FIT_SHARE = 0.05
 MIN_FIT_QUALITY = 1e-3  # a registered pair keeps a positive share, however poor its fit
@@ -132,16 +137,15 @@ class PairRegistrations:
         return None if new is None or reference is None else float(bhattacharyya(new[None], reference[None])[0, 0])
 
     def misfit(self, new_id: int, reference_id: int, state: AssociationState,
-               min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR,
-               partial_view_min_share: float = PARTIAL_VIEW_MIN_SHARE) -> bool:
+               min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
         """Whether the pair's clouds show another object: their colours agree less than min_colour, or they cover
         each other less than min_overlap (another shape or size) and the new cloud is no partial view of the
-        reference one backed by partial_view_min_share of new_id's votes in `state` (`is_partial_view`). False
+        reference one backed by PARTIAL_VIEW_MIN_SHARE of new_id's votes in `state` (`is_partial_view`). False
         when a cloud is missing or small."""
         motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
         misshapen = (motion is not None and motion.overlap < min_overlap
                      and not (is_partial_view(motion)
-                              and state.vote_share(new_id, reference_id) >= partial_view_min_share))
+                              and state.vote_share(new_id, reference_id) >= PARTIAL_VIEW_MIN_SHARE))
         return misshapen or (colour is not None and colour < min_colour)
 
 
@@ -169,12 +173,13 @@ def unvoted_pairs(state: AssociationState) -> set[tuple[int, int]]:
 
 def in_place_matches(state: AssociationState, registrations: PairRegistrations,
                      min_overlap: float = DEFAULT_MIN_OVERLAP) -> dict[int, int]:
-    """New instances found standing where a reference object stood, their clouds fitting (no
-    `PairRegistrations.misfit`, registered motion <= IN_PLACE_MAX_M) and at least one of their votes for it: new id
-    -> reference id. In its old place a partial view (`is_partial_view`) fits with any share of the votes (scene
-    7601: an unmoved, half-occluded lego seen in 4 frames, 10 % of its votes for itself, fitness 1.00, coverage
-    0.82). A reference object fitted in place by two new instances, or a new instance fitting two, keeps
-    the better overlap. The vote: a moved flat jenga block landed where a flat object of another shape had stood and
+    """New instances found standing where a reference object stood, their clouds fitting (registered motion <=
+    IN_PLACE_MAX_M; no `PairRegistrations.misfit`, or overlap >= IN_PLACE_MIN_OVERLAP with colours agreeing >=
+    IN_PLACE_MIN_COLOUR) and at least one of their votes for it: new id -> reference id. The lower overlap bar: the
+    two trials often see an unmoved object from other sides (scene 7601: a half-occluded lego seen in 4 frames, 10 %
+    of its votes for itself, overlap 0.82; 8303, 8309: 0.78 and 0.75, the reference trial saw 52-54 points of it).
+    A reference object fitted in place by two new instances, or a new instance fitting two, keeps the better
+    overlap. The vote: a moved flat jenga block landed where a flat object of another shape had stood and
     fitted it (fresh scene 5804, overlap 0.95, 3.9 cm) with none of its 1470 votes for it; on 41 other scenes every
     right in-place pair had at least 5 votes."""
     centres = {r: c[:, :3].mean(axis=0) for r, c in registrations.reference_clouds.items()}
@@ -189,9 +194,12 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
             if reference_id not in voted or np.linalg.norm(centre - reference_centre) > 4.0 * IN_PLACE_MAX_M:
                 continue  # no vote for it, or too far (partial views shift centroids, hence 4x)
             motion = registrations.motion(new_id, reference_id)
-            if (motion is not None
-                    and not registrations.misfit(new_id, reference_id, state, min_overlap, partial_view_min_share=0.0)
-                    and motion.moved_distance(reference_centre) <= IN_PLACE_MAX_M):
+            if motion is None or motion.moved_distance(reference_centre) > IN_PLACE_MAX_M:
+                continue
+            colour = registrations.colour_agreement(new_id, reference_id)
+            close = (motion.overlap >= IN_PLACE_MIN_OVERLAP and colour is not None
+                     and colour >= IN_PLACE_MIN_COLOUR)
+            if close or not registrations.misfit(new_id, reference_id, state, min_overlap):
                 fits.append((motion.overlap, new_id, reference_id))
     matches: dict[int, int] = {}
     for _, new_id, reference_id in sorted(fits, reverse=True):

@@ -20,6 +20,8 @@ from byenc_ros.open_world import (
     DEFAULT_MIN_COLOUR,
     DEFAULT_MIN_OVERLAP,
     FIT_WEIGHT_EXPONENT,
+    IN_PLACE_MIN_COLOUR,
+    IN_PLACE_MIN_OVERLAP,
     MIN_GREY_WORLD_CLOUDS,
     ChangeReport,
     ObjectChange,
@@ -428,19 +430,28 @@ def test_an_object_fitting_another_objects_old_place_without_a_vote_for_it_is_no
     assert in_place_matches(state, registrations) == {10: 1}
 
 
-def test_a_partial_view_in_its_old_place_keeps_its_id_with_few_of_its_votes():
-    # the new trial saw the unmoved L shape from one side only, and most of its few votes went to a cube elsewhere
+def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colours_agree():
+    # the unmoved L shape seen from one side only, most of its few votes for a box elsewhere; four boxes around
+    # it in both trials, so that each trial has enough clouds for the colour check
     seen = L_SHAPE[L_SHAPE[:, 1] < 2.04]
-    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
-    registrations = PairRegistrations({10: seen}, {1: L_SHAPE, 2: cube})
+    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
+             for r in (2, 3, 4, 5)}
+    registrations = PairRegistrations({10: seen, **{10 + r: box for r, box in boxes.items()}}, {1: L_SHAPE, **boxes})
     motion = registrations.motion(10, 1)
-    assert motion.overlap < DEFAULT_MIN_OVERLAP and is_partial_view(motion)
-    state = AssociationState([1, 2])
+    assert IN_PLACE_MIN_OVERLAP <= motion.overlap < DEFAULT_MIN_OVERLAP
+    assert registrations.colour_agreement(10, 1) >= IN_PLACE_MIN_COLOUR
+    state = AssociationState([1, 2, 3, 4, 5])
     state.add_votes(10, [1] + [2] * 9)
-    assert in_place_matches(state, registrations) == {10: 1}
-    assert verified_assignment(parse_method("bye"), state, None, 1.0, frozenset(), registrations).matches == {10: 1}
-    moved_away = PairRegistrations({10: moved(seen, yaw_motion(50.0, (0.5, -1.0, 0.0)))}, {1: L_SHAPE, 2: cube})
-    assert in_place_matches(state, moved_away) == {}  # elsewhere, a partial view needs most of its votes
+    assert registrations.misfit(10, 1, state)  # elsewhere it would not fit: 0.1 of its votes back no partial view
+    assert in_place_matches(state, registrations)[10] == 1
+    assert verified_assignment(parse_method("bye"), state, None, 1.0, frozenset(), registrations).reference_of(10) == 1
+    new_boxes = {10 + r: box for r, box in boxes.items()}
+    moved_away = PairRegistrations({10: moved(seen, yaw_motion(50.0, (0.5, -1.0, 0.0))), **new_boxes},
+                                   {1: L_SHAPE, **boxes})
+    assert 10 not in in_place_matches(state, moved_away)
+    other_colour = np.hstack([seen[:, :3], np.tile((0.2, 0.3, 0.9), (len(seen), 1))])
+    repainted = PairRegistrations({10: other_colour, **new_boxes}, {1: L_SHAPE, **boxes})
+    assert 10 not in in_place_matches(state, repainted)  # another object of that shape, standing where 1 stood
 
 
 def test_an_object_hidden_in_its_old_place_keeps_its_id_from_a_moved_look_alike():
