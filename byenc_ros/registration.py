@@ -6,7 +6,8 @@ depth squared) and mask-border points: for finding the motion, a point with fewe
 than `density_share` of the cloud's median count is dropped (at least half the points stay: the surface is where
 the frames agree); fitness, reverse fitness and rmse of the found motion are measured on all points. Coarse:
 align the centroids and try `yaw_steps` yaws about world z; fine: point-to-plane ICP from each of the best few
-yaws (a fit that runs off keeps its coarse start), and the chosen fit polished by ICP at half the voxel and
+yaws (a fit that runs off, fitting worse than where it started, keeps its coarse start: scene 8301, a mug's 98-point
+reference cloud let the ICP slide 13 cm down), and the chosen fit polished by ICP at half the voxel and
 distance (kept when no worse). The ICP is constrained to a yaw and a shift (4 DoF, `upright`, the default): on
 partial 1 cm clouds a free 6-DoF fit tilts the object by a few degrees and turns it by more (dev scenes
 5102-5106 / 5201-5205: median rotation error 5.6 deg with 6 DoF, 3.2 with 4). Fitness is measured from the new
@@ -176,12 +177,11 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
     shift[:3, 3] = target_centre - source_centre
     coarse = [shift @ _yaw_about(source_centre, 2.0 * math.pi * k / yaw_steps) for k in range(yaw_steps)]
     ranked = sorted(coarse, key=coarse_score, reverse=True)[:refine]
-    extent = float(np.linalg.norm(np.ptp(np.asarray(source.points), axis=0)))
     fits = []
     for start in ranked:
         T = _icp(source, target, start, max_distance_m, iterations, upright)
-        if np.linalg.norm(T[:3, :3] @ source_centre + T[:3, 3] - target_centre) > max(extent, max_distance_m):
-            T = start  # ICP ran off (too few points to constrain it): keep the coarse fit
+        if coarse_score(T) < coarse_score(start):
+            T = start  # ICP ran off (too few points or poor normals to constrain it): keep the coarse fit
         result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
         score = float(result.fitness) - result.inlier_rmse / max_distance_m - colour_weight * colour_error(T)
         fits.append((score, T))

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 
+from byenc_ros import registration
 from byenc_ros.association import AssociationState, ScoreMatrix
 from byenc_ros.bank import MemoryBank
 from byenc_ros.evaluation import open_world_scores
@@ -80,6 +81,19 @@ def test_registration_recovers_a_known_rigid_motion_from_a_partial_view(yaw_deg:
                                truth[:3, :3] @ centre + truth[:3, 3], atol=0.01)
     error = math.degrees(math.acos(np.clip((np.trace(motion.transform[:3, :3].T @ truth[:3, :3]) - 1) / 2, -1, 1)))
     assert error < 3.0
+
+
+def test_an_icp_that_runs_off_keeps_its_coarse_start(monkeypatch: pytest.MonkeyPatch):
+    # an ICP that slides every fit 13 cm down (a sparse reference cloud with poor normals did so in scene 8301)
+    def sliding_icp(source, target, start, *args):
+        slide = np.eye(4)
+        slide[2, 3] = -0.13
+        return slide @ start
+
+    monkeypatch.setattr(registration, "_icp", sliding_icp)
+    truth = yaw_motion(0.0, (0.0, 0.0, 0.0))
+    motion = register(L_SHAPE, moved(L_SHAPE, truth)[::2])
+    assert motion.fitness > 0.95 and np.linalg.norm(motion.translation) < 0.01
 
 
 def test_an_upright_fit_turns_only_about_z_and_the_free_fit_recovers_a_tilt():
