@@ -197,9 +197,9 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
             if motion is None or motion.moved_distance(reference_centre) > IN_PLACE_MAX_M:
                 continue
             colour = registrations.colour_agreement(new_id, reference_id)
-            close = (motion.overlap >= IN_PLACE_MIN_OVERLAP and colour is not None
-                     and colour >= IN_PLACE_MIN_COLOUR)
-            if close or not registrations.misfit(new_id, reference_id, state, min_overlap):
+            loose_fit = (motion.overlap >= IN_PLACE_MIN_OVERLAP and colour is not None
+                         and colour >= IN_PLACE_MIN_COLOUR)
+            if loose_fit or not registrations.misfit(new_id, reference_id, state, min_overlap):
                 fits.append((motion.overlap, new_id, reference_id))
     matches: dict[int, int] = {}
     for _, new_id, reference_id in sorted(fits, reverse=True):

@@ -176,15 +176,14 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
     shift = np.eye(4)
     shift[:3, 3] = target_centre - source_centre
     coarse = [shift @ _yaw_about(source_centre, 2.0 * math.pi * k / yaw_steps) for k in range(yaw_steps)]
-    ranked = sorted(coarse, key=coarse_score, reverse=True)[:refine]
+    ranked = sorted(((coarse_score(T), T) for T in coarse), key=lambda scored: scored[0], reverse=True)[:refine]
     fits = []
-    for start in ranked:
+    for start_score, start in ranked:
         T = _icp(source, target, start, max_distance_m, iterations, upright)
-        if coarse_score(T) < coarse_score(start):
-            T = start  # ICP ran off (too few points or poor normals to constrain it): keep the coarse fit
-        result = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
-        score = float(result.fitness) - result.inlier_rmse / max_distance_m - colour_weight * colour_error(T)
-        fits.append((score, T))
+        geometric = coarse_score(T)
+        if geometric < start_score:  # ICP ran off (too few points or poor normals to constrain it): keep the start
+            T, geometric = start, start_score
+        fits.append((geometric - colour_weight * colour_error(T), T))
     best = max(score for score, _ in fits)
     chosen = min((T for score, T in fits if score >= best - tie_score), key=lambda T: _rotation_deg(T[:3, :3]))
     T = _refined(new, reference, chosen, voxel_size_m / 2.0, max_distance_m / 2.0, iterations, upright)

@@ -450,7 +450,8 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
     seen = L_SHAPE[L_SHAPE[:, 1] < 2.04]
     boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
              for r in (2, 3, 4, 5)}
-    registrations = PairRegistrations({10: seen, **{10 + r: box for r, box in boxes.items()}}, {1: L_SHAPE, **boxes})
+    new_boxes = {10 + r: box for r, box in boxes.items()}
+    registrations = PairRegistrations({10: seen, **new_boxes}, {1: L_SHAPE, **boxes})
     motion = registrations.motion(10, 1)
     assert IN_PLACE_MIN_OVERLAP <= motion.overlap < DEFAULT_MIN_OVERLAP
     assert registrations.colour_agreement(10, 1) >= IN_PLACE_MIN_COLOUR
@@ -459,7 +460,6 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
     assert registrations.misfit(10, 1, state)  # elsewhere it would not fit: 0.1 of its votes back no partial view
     assert in_place_matches(state, registrations)[10] == 1
     assert verified_assignment(parse_method("bye"), state, None, 1.0, frozenset(), registrations).reference_of(10) == 1
-    new_boxes = {10 + r: box for r, box in boxes.items()}
     moved_away = PairRegistrations({10: moved(seen, yaw_motion(50.0, (0.5, -1.0, 0.0))), **new_boxes},
                                    {1: L_SHAPE, **boxes})
     assert 10 not in in_place_matches(state, moved_away)
