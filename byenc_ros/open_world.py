@@ -52,6 +52,16 @@ IN_PLACE_MAX_M = 0.05
 # 0.98-1.00; the one other object voting for an old place it stood at: overlap 0.72, colours 0.80)
 IN_PLACE_MIN_OVERLAP = 0.7
 IN_PLACE_MIN_COLOUR = 0.9
+# an instance left without an id whose cloud the reference cloud of an object left without one lies on (reverse
+# fitness >= SEEN_MORE_FITNESS) and covers at least SEEN_MORE_COVERAGE of, with colours agreeing at least
+# SEEN_MORE_MIN_COLOUR and at least SEEN_MORE_MIN_SHARE of its votes for it, is that object, seen from more sides
+# than in the reference trial (`seen_more_matches`; 32 cached scenes: 4 such true pairs, shares 0.24-0.41,
+# reverse fitness 0.96-1.00, coverage 0.71-0.87; every other leftover pair with that share and fit had colours
+# <= 0.79, or reverse fitness <= 0.95)
+SEEN_MORE_FITNESS = 0.96
+SEEN_MORE_COVERAGE = 0.7
+SEEN_MORE_MIN_COLOUR = 0.9
+SEEN_MORE_MIN_SHARE = 0.2
 # pairs with at least this vote share are registered, and their share weighted by how well their clouds fit
 MIN_FIT_SHARE = 0.05
 MIN_FIT_QUALITY = 1e-3  # a registered pair keeps a positive share, however poor its fit
@@ -208,6 +218,35 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
     return matches
 
 
+def seen_more_matches(state: AssociationState, registrations: PairRegistrations, assignment: Assignment,
+                      novel: frozenset[int], hidden: frozenset[int]) -> dict[int, int]:
+    """Pairs of a new instance and a reference object that `assignment` both left without a match, where the
+    reference cloud lies on the new one and covers most of it (the constants SEEN_MORE_*): the object seen from
+    more sides than in the reference trial, which the overlap bar turns away (fresh scene 8315: a duck, 821
+    points against 156, overlap 0.71, 25 % of its votes for itself). new id -> reference id, the larger vote
+    share first; novel new instances and hidden reference objects take no part."""
+    free = set(assignment.unmatched_reference_ids) - hidden
+    candidates = []
+    for new_id in assignment.unmatched_new_ids:
+        if new_id in novel:
+            continue
+        for reference_id in free:
+            share = state.vote_share(new_id, reference_id)
+            if share < SEEN_MORE_MIN_SHARE:
+                continue
+            motion = registrations.motion(new_id, reference_id)
+            colour = registrations.colour_agreement(new_id, reference_id)
+            if (motion is not None and motion.reverse_fitness >= SEEN_MORE_FITNESS
+                    and motion.fitness >= SEEN_MORE_COVERAGE and colour is not None
+                    and colour >= SEEN_MORE_MIN_COLOUR):
+                candidates.append((share, new_id, reference_id))
+    matches: dict[int, int] = {}
+    for _, new_id, reference_id in sorted(candidates, reverse=True):
+        if new_id not in matches and reference_id not in matches.values():
+            matches[new_id] = reference_id
+    return matches
+
+
 def fit_quality(motion: RigidMotion) -> float:
     """How well a registered pair's clouds fit, in (0, 1]: their overlap times 1 - inlier rmse / MAX_DISTANCE_M."""
     return max(motion.overlap * (1.0 - motion.rmse / MAX_DISTANCE_M), MIN_FIT_QUALITY)
@@ -262,7 +301,8 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     likely still there (scenes 7609, 8212, 8213: a moved look-alike took the id of the object covered in the new
     trial, with 46-62 % of its votes).
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
-    object, the one whose cloud fits it better takes it."""
+    object, the one whose cloud fits it better takes it. Last, an instance and a reference object both left
+    without a match pair up when the new cloud shows the object from more sides (`seen_more_matches`)."""
     in_place = in_place_matches(state, registrations, min_overlap)
     taken = set(in_place.values()) | set(hidden)
     pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
@@ -276,11 +316,13 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
         found = {(new_id, reference_id) for new_id, reference_id in assignment.matches.items()
                  if registrations.misfit(new_id, reference_id, state, min_overlap)}
         if not found:
-            return _with_matches(assignment, in_place)
+            break
         misfits |= found
-    # still unsettled after `rounds`: every instance with a misfit takes the new-object option
-    return _with_matches(method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
-                                           unvoted | misfits | pinned, shares), in_place)
+    else:  # still unsettled after `rounds`: every instance with a misfit takes the new-object option
+        assignment = method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
+                                       unvoted | misfits | pinned, shares)
+    assignment = _with_matches(assignment, in_place)
+    return _with_matches(assignment, seen_more_matches(state, registrations, assignment, novel, hidden))
 
 
 def describe_changes(

@@ -24,6 +24,8 @@ from byenc_ros.open_world import (
     IN_PLACE_MIN_COLOUR,
     IN_PLACE_MIN_OVERLAP,
     MIN_GREY_WORLD_CLOUDS,
+    SEEN_MORE_COVERAGE,
+    SEEN_MORE_FITNESS,
     ChangeReport,
     ObjectChange,
     PairRegistrations,
@@ -466,6 +468,41 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
     other_colour = np.hstack([seen[:, :3], np.tile((0.2, 0.3, 0.9), (len(seen), 1))])
     repainted = PairRegistrations({10: other_colour, **new_boxes}, {1: L_SHAPE, **boxes})
     assert 10 not in in_place_matches(state, repainted)  # another object of that shape, standing where 1 stood
+
+
+def test_an_object_seen_from_more_sides_than_in_the_reference_trial_takes_its_left_over_id():
+    # the reference trial saw the L shape from one side only; the new trial saw all of it, moved, and most of its
+    # votes went to a box that its own instance takes; four boxes in both trials, for the colour check
+    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
+             for r in (2, 3, 4, 5)}
+    new_boxes = {10 + r: box for r, box in boxes.items()}
+    whole = moved(L_SHAPE, yaw_motion(50.0, (0.5, -1.0, 0.0)))
+    reference = {1: L_SHAPE[L_SHAPE[:, 1] < 2.04], **boxes}
+    registrations = PairRegistrations({10: whole, **new_boxes}, reference)
+    motion = registrations.motion(10, 1)
+    assert motion.overlap < DEFAULT_MIN_OVERLAP and not is_partial_view(motion)
+    assert motion.reverse_fitness >= SEEN_MORE_FITNESS and motion.fitness >= SEEN_MORE_COVERAGE
+
+    def votes(for_the_l: int) -> AssociationState:
+        state = AssociationState([1, 2, 3, 4, 5])
+        state.add_votes(10, [1] * for_the_l + [2] * (10 - for_the_l))
+        for r in (2, 3, 4, 5):
+            state.add_votes(10 + r, [r] * 10)
+        return state
+
+    bye = parse_method("bye")
+    state = votes(3)
+    assert registrations.misfit(10, 1, state)  # the overlap bar alone turns the pair away
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).reference_of(10) == 1
+    # not with 1 vote in 10, nor when 10 is novel, nor when 1 is hidden in its old place
+    assert verified_assignment(bye, votes(1), None, 1.0, frozenset(), registrations).reference_of(10) is None
+    assert verified_assignment(bye, state, None, 1.0, frozenset({10}), registrations).reference_of(10) is None
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations,
+                               hidden=frozenset({1})).reference_of(10) is None
+    # nor is an object of that shape in another colour the L
+    repainted = np.hstack([whole[:, :3], np.tile((0.2, 0.3, 0.9), (len(whole), 1))])
+    other = PairRegistrations({10: repainted, **new_boxes}, reference)
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), other).reference_of(10) is None
 
 
 def test_an_object_hidden_in_its_old_place_keeps_its_id_from_a_moved_look_alike():
