@@ -55,13 +55,21 @@ IN_PLACE_MIN_COLOUR = 0.9
 # an instance left without an id whose cloud the reference cloud of an object left without one lies on (reverse
 # fitness >= SEEN_MORE_FITNESS) and covers at least SEEN_MORE_COVERAGE of, with colours agreeing at least
 # SEEN_MORE_MIN_COLOUR and at least SEEN_MORE_MIN_SHARE of its votes for it, is that object, seen from more sides
-# than in the reference trial (`seen_more_matches`; 32 cached scenes: 4 such true pairs, shares 0.24-0.41,
+# than in the reference trial (`left_over_matches`; 32 cached scenes: 4 such true pairs, shares 0.24-0.41,
 # reverse fitness 0.96-1.00, coverage 0.71-0.87; every other leftover pair with that share and fit had colours
 # <= 0.79, or reverse fitness <= 0.95)
 SEEN_MORE_FITNESS = 0.96
 SEEN_MORE_COVERAGE = 0.7
 SEEN_MORE_MIN_COLOUR = 0.9
 SEEN_MORE_MIN_SHARE = 0.2
+# and so do such a pair when the instance was glimpsed: seen in at most GLIMPSE_MAX_FRAMES frames, its cloud lying on
+# the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covering at least GLIMPSE_MIN_COVERAGE of it, its colours
+# agreeing (>= DEFAULT_MIN_COLOUR), GLIMPSE_MIN_SHARE of its votes for it (42 cached scenes: 3 such true pairs, 1-4
+# frames, coverage 0.56-0.58, shares 0.97-1.00; the other left-over partial views with half of their votes had
+# 25-85 frames)
+GLIMPSE_MAX_FRAMES = 5
+GLIMPSE_MIN_COVERAGE = 0.5
+GLIMPSE_MIN_SHARE = 0.9
 # pairs with at least this vote share are registered, and their share weighted by how well their clouds fit
 MIN_FIT_SHARE = 0.05
 MIN_FIT_QUALITY = 1e-3  # a registered pair keeps a positive share, however poor its fit
@@ -218,27 +226,34 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
     return matches
 
 
-def seen_more_matches(state: AssociationState, registrations: PairRegistrations, assignment: Assignment,
+def left_over_matches(state: AssociationState, registrations: PairRegistrations, assignment: Assignment,
                       novel: frozenset[int], hidden: frozenset[int]) -> dict[int, int]:
-    """Pairs of a new instance and a reference object that `assignment` both left without a match, where the
-    reference cloud lies on the new one and covers most of it (the constants SEEN_MORE_*): the object seen from
-    more sides than in the reference trial, which the overlap bar turns away (fresh scene 8315: a duck, 821
-    points against 156, overlap 0.71, 25 % of its votes for itself). new id -> reference id, the larger vote
-    share first; novel new instances and hidden reference objects take no part."""
+    """Pairs of a new instance and a reference object that `assignment` both left without a match, whose clouds
+    fit as one object seen from other sides than the overlap bar allows for (the constants SEEN_MORE_* and
+    GLIMPSE_*): the reference cloud lies on the new one and covers most of it, the new trial having seen more of
+    the object (fresh scene 8315: a duck, 821 points against 156, overlap 0.71, 25 % of its votes for itself); or
+    the instance was glimpsed in a few frames, its cloud lying on part of the reference one (scene 8327: a toy cube
+    seen in 4 frames, covering 0.58 of its reference cloud, 97 % of its votes for it). new id -> reference id, the
+    larger vote share first; novel new instances and hidden reference objects take no part."""
     free = set(assignment.unmatched_reference_ids) - hidden
     candidates = []
     for new_id in assignment.unmatched_new_ids:
         if new_id in novel:
             continue
+        glimpsed = state.observations(new_id) <= GLIMPSE_MAX_FRAMES
         for reference_id in free:
             share = state.vote_share(new_id, reference_id)
             if share < SEEN_MORE_MIN_SHARE:
                 continue
             motion = registrations.motion(new_id, reference_id)
             colour = registrations.colour_agreement(new_id, reference_id)
-            if (motion is not None and motion.reverse_fitness >= SEEN_MORE_FITNESS
-                    and motion.fitness >= SEEN_MORE_COVERAGE and colour is not None
-                    and colour >= SEEN_MORE_MIN_COLOUR):
+            if motion is None or colour is None:
+                continue
+            seen_more = (motion.reverse_fitness >= SEEN_MORE_FITNESS and motion.fitness >= SEEN_MORE_COVERAGE
+                         and colour >= SEEN_MORE_MIN_COLOUR)
+            seen_less = (glimpsed and share >= GLIMPSE_MIN_SHARE and motion.fitness >= PARTIAL_VIEW_FITNESS
+                         and motion.reverse_fitness >= GLIMPSE_MIN_COVERAGE and colour >= DEFAULT_MIN_COLOUR)
+            if seen_more or seen_less:
                 candidates.append((share, new_id, reference_id))
     matches: dict[int, int] = {}
     for _, new_id, reference_id in sorted(candidates, reverse=True):
@@ -302,7 +317,8 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     trial, with 46-62 % of its votes).
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
     object, the one whose cloud fits it better takes it. Last, an instance and a reference object both left
-    without a match pair up when the new cloud shows the object from more sides (`seen_more_matches`)."""
+    without a match pair up when their clouds show the object from more sides, or the instance was glimpsed in a
+    few frames from one side (`left_over_matches`)."""
     in_place = in_place_matches(state, registrations, min_overlap)
     taken = set(in_place.values()) | set(hidden)
     pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
@@ -322,7 +338,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
         assignment = method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
                                        unvoted | misfits | pinned, shares)
     assignment = _with_matches(assignment, in_place)
-    return _with_matches(assignment, seen_more_matches(state, registrations, assignment, novel, hidden))
+    return _with_matches(assignment, left_over_matches(state, registrations, assignment, novel, hidden))
 
 
 def describe_changes(

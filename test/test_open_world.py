@@ -21,9 +21,12 @@ from byenc_ros.open_world import (
     DEFAULT_MIN_COLOUR,
     DEFAULT_MIN_OVERLAP,
     FIT_WEIGHT_EXPONENT,
+    GLIMPSE_MAX_FRAMES,
+    GLIMPSE_MIN_COVERAGE,
     IN_PLACE_MIN_COLOUR,
     IN_PLACE_MIN_OVERLAP,
     MIN_GREY_WORLD_CLOUDS,
+    MIN_PARTIAL_COVERAGE,
     SEEN_MORE_COVERAGE,
     SEEN_MORE_FITNESS,
     ChangeReport,
@@ -503,6 +506,32 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_takes_its_le
     repainted = np.hstack([whole[:, :3], np.tile((0.2, 0.3, 0.9), (len(whole), 1))])
     other = PairRegistrations({10: repainted, **new_boxes}, reference)
     assert verified_assignment(bye, state, None, 1.0, frozenset(), other).reference_of(10) is None
+
+
+def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id():
+    # the moved L shape seen in 3 frames from its front only: its cloud lies on the reference cloud, covering 0.68
+    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
+             for r in (2, 3, 4, 5)}
+    front = moved(L_SHAPE[L_SHAPE[:, 1] < 2.02], yaw_motion(50.0, (0.5, -1.0, 0.0)))
+    registrations = PairRegistrations({10: front, **{10 + r: box for r, box in boxes.items()}}, {1: L_SHAPE, **boxes})
+    motion = registrations.motion(10, 1)
+    assert GLIMPSE_MIN_COVERAGE <= motion.reverse_fitness < MIN_PARTIAL_COVERAGE and not is_partial_view(motion)
+
+    def votes(frames: int, for_the_l: int) -> AssociationState:
+        state = AssociationState([1, 2, 3, 4, 5])
+        for _ in range(frames):
+            state.add_votes(10, [1] * for_the_l + [2] * (10 - for_the_l))
+        for r in (2, 3, 4, 5):
+            state.add_votes(10 + r, [r] * 10)
+        return state
+
+    bye = parse_method("bye")
+    state = votes(3, 10)
+    assert registrations.misfit(10, 1, state)
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).reference_of(10) == 1
+    # seen in more frames, a view this partial is another object; so it is with 0.8 of the votes
+    for other in (votes(GLIMPSE_MAX_FRAMES + 1, 10), votes(3, 8)):
+        assert verified_assignment(bye, other, None, 1.0, frozenset(), registrations).reference_of(10) is None
 
 
 def test_an_object_hidden_in_its_old_place_keeps_its_id_from_a_moved_look_alike():
