@@ -56,13 +56,13 @@ IN_PLACE_MIN_COLOUR = 0.9
 # fitness >= SEEN_MORE_FITNESS) and covers at least SEEN_MORE_COVERAGE of, with colours agreeing at least
 # SEEN_MORE_MIN_COLOUR and at least SEEN_MORE_MIN_SHARE of its votes for it, is that object, seen from more sides
 # than in the reference trial (`left_over_matches`; 32 cached scenes: 4 such true pairs, shares 0.24-0.41,
-# reverse fitness 0.96-1.00, coverage 0.71-0.87; every other leftover pair with that share and fit had colours
+# reverse fitness 0.96-1.00, coverage 0.71-0.87; every other left-over pair with that share and fit had colours
 # <= 0.79, or reverse fitness <= 0.95)
 SEEN_MORE_FITNESS = 0.96
 SEEN_MORE_COVERAGE = 0.7
 SEEN_MORE_MIN_COLOUR = 0.9
 SEEN_MORE_MIN_SHARE = 0.2
-# and so do such a pair when the instance was glimpsed: seen in at most GLIMPSE_MAX_FRAMES frames, its cloud lying on
+# and so does such a pair when the instance was glimpsed: seen in at most GLIMPSE_MAX_FRAMES frames, its cloud lying on
 # the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covering at least GLIMPSE_MIN_COVERAGE of it, its colours
 # agreeing (>= DEFAULT_MIN_COLOUR), GLIMPSE_MIN_SHARE of its votes for it (42 cached scenes: 3 such true pairs, 1-4
 # frames, coverage 0.56-0.58, shares 0.97-1.00; the other left-over partial views with half of their votes had
