@@ -167,10 +167,19 @@ class PairRegistrations:
         return misshapen or (colour is not None and colour < min_colour)
 
 
-def is_partial_view(motion: RigidMotion) -> bool:
+def is_partial_view(motion: RigidMotion, min_coverage: float = MIN_PARTIAL_COVERAGE) -> bool:
     """Whether the registered new cloud lies on the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covers
-    most of it (reverse fitness >= MIN_PARTIAL_COVERAGE): the same object seen from fewer sides."""
-    return motion.fitness >= PARTIAL_VIEW_FITNESS and motion.reverse_fitness >= MIN_PARTIAL_COVERAGE
+    at least min_coverage of it (reverse fitness): the same object seen from fewer sides."""
+    return motion.fitness >= PARTIAL_VIEW_FITNESS and motion.reverse_fitness >= min_coverage
+
+
+def one_to_one(candidates: list[tuple[float, int, int]]) -> dict[int, int]:
+    """(score, new id, reference id) candidates -> new id -> reference id, the higher score first, each id once."""
+    matches: dict[int, int] = {}
+    for _, new_id, reference_id in sorted(candidates, reverse=True):
+        if new_id not in matches and reference_id not in matches.values():
+            matches[new_id] = reference_id
+    return matches
 
 
 def fits_majority(state: AssociationState, registrations: PairRegistrations, new_id: int,
@@ -219,11 +228,7 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
                          and colour >= IN_PLACE_MIN_COLOUR)
             if loose_fit or not registrations.misfit(new_id, reference_id, state, min_overlap):
                 fits.append((motion.overlap, new_id, reference_id))
-    matches: dict[int, int] = {}
-    for _, new_id, reference_id in sorted(fits, reverse=True):
-        if new_id not in matches and reference_id not in matches.values():
-            matches[new_id] = reference_id
-    return matches
+    return one_to_one(fits)
 
 
 def left_over_matches(state: AssociationState, registrations: PairRegistrations, assignment: Assignment,
@@ -251,15 +256,11 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
                 continue
             seen_more = (motion.reverse_fitness >= SEEN_MORE_FITNESS and motion.fitness >= SEEN_MORE_COVERAGE
                          and colour >= SEEN_MORE_MIN_COLOUR)
-            seen_less = (glimpsed and share >= GLIMPSE_MIN_SHARE and motion.fitness >= PARTIAL_VIEW_FITNESS
-                         and motion.reverse_fitness >= GLIMPSE_MIN_COVERAGE and colour >= DEFAULT_MIN_COLOUR)
+            seen_less = (glimpsed and share >= GLIMPSE_MIN_SHARE and colour >= DEFAULT_MIN_COLOUR
+                         and is_partial_view(motion, GLIMPSE_MIN_COVERAGE))
             if seen_more or seen_less:
                 candidates.append((share, new_id, reference_id))
-    matches: dict[int, int] = {}
-    for _, new_id, reference_id in sorted(candidates, reverse=True):
-        if new_id not in matches and reference_id not in matches.values():
-            matches[new_id] = reference_id
-    return matches
+    return one_to_one(candidates)
 
 
 def fit_quality(motion: RigidMotion) -> float:
