@@ -28,13 +28,14 @@ from byenc_ros.open_world import (
     verified_assignment,
 )
 from byenc_ros.scene_model import SceneModel
-from byenc_ros.visibility import PlaceChecker, place_config
+from byenc_ros.visibility import PlaceChecker, hidden_in_reference, place_config
 from byenc_ros.wire import associations_payload, observations_as_sent
 
 
 @dataclass
 class TrialAssociation:
-    """Vote tallies of a new trial, its instance map, and what it showed of the reference objects' old places."""
+    """Vote tallies of a new trial, its instance map, what it showed of the reference objects' old places, and
+    which of its instances stand where the reference trial saw something no mask claimed."""
 
     state: AssociationState
     instance_map: InstanceMap
@@ -42,13 +43,15 @@ class TrialAssociation:
     frames: int = 0
     last_stamp_ns: int = 0
     frames_dropped: int = 0  # of the trial, never voted on (a bag's frames its reader skipped)
+    hidden_in_reference: frozenset[int] = frozenset()  # byenc_ros.visibility.hidden_in_reference
 
 
 def associate_trial(
     model: SceneModel, frames: Iterable[Frame], k: int = DEFAULT_K, map_config: MapConfig = MapConfig()
 ) -> TrialAssociation:
     """Vote every observation of the new trial, frame by frame (the points as the live encoder gets them,
-    wire.observations_as_sent), and check the reference objects' old places."""
+    wire.observations_as_sent), check the reference objects' old places, and at the end the new instances' places
+    in the model's reference views (none without them)."""
     result = TrialAssociation(AssociationState(model.bank.reference_ids),
                               InstanceMap(replace(map_config, keep_observations=False)),
                               PlaceChecker(model.reference_clouds, place_config(map_config)))
@@ -62,6 +65,9 @@ def associate_trial(
         result.last_stamp_ns = frame.stamp_ns
     if result.instance_map.tracker is not None:  # per-frame ids: merged instances, and ghosts that are no objects
         result.state = result.state.tracked(result.instance_map.merged_ids, result.instance_map.instance_ids)
+    if model.reference_views is not None:
+        result.hidden_in_reference = hidden_in_reference(model.reference_views, result.instance_map.instance_clouds(),
+                                                         result.places.config)
     return result
 
 
@@ -85,7 +91,8 @@ def assign(
     if registrations is None:
         return method_assignment(parsed, trial.state, other, weight, novel)
     return verified_assignment(parsed, trial.state, other, weight, novel, registrations,
-                               hidden=trial.places.evidence.hidden_in_place(trial.places.config))
+                               hidden=trial.places.evidence.hidden_in_place(trial.places.config),
+                               hidden_in_reference=trial.hidden_in_reference)
 
 
 def trial_registrations(trial: TrialAssociation, reference_clouds: dict[int, np.ndarray]) -> PairRegistrations:
@@ -97,7 +104,7 @@ def trial_changes(trial: TrialAssociation, assignment: Assignment, registrations
                   moved_threshold_m: float = DEFAULT_MOVED_THRESHOLD_M) -> ChangeReport:
     """The open-world report (moved / added / removed / unseen) of a trial's assignment."""
     return describe_changes(trial.state, assignment, registrations, trial.places.evidence, moved_threshold_m,
-                            trial.places.config)
+                            trial.places.config, trial.hidden_in_reference)
 
 
 def trial_payload(trial: TrialAssociation, method: str, assignment: Assignment, changes: ChangeReport | None = None,

@@ -5,7 +5,8 @@ One function, `describe_changes`, makes the report for `evaluate` and the associ
 - new instances whose novelty score is above the calibrated threshold (byenc_ros.novelty) take no reference
   id: status "added" (the assignment leaves them out, see methods.method_assignment); so do those whose cloud
   does not fit the cloud of the reference object they were matched to, in shape or in colour
-  (`verified_assignment`);
+  (`verified_assignment`), and those standing where the reference trial saw something no mask claimed
+  (`hidden_in_reference`: new to the model, though most likely there all along, unseen);
 - a matched pair is registered (byenc_ros.registration): status "moved" when the motion carries the reference
   centroid farther than `moved_threshold_m`, else "unchanged";
 - an unmatched reference object is removed when the new trial looked at its old place and found it free, or
@@ -89,6 +90,7 @@ class ObjectChange:
     reference_position: np.ndarray | None
     motion: RigidMotion | None
     novelty: float | None
+    hidden_in_reference: bool = False  # where it stands, the reference trial saw something no mask claimed
 
     @property
     def moved(self) -> bool:
@@ -107,7 +109,8 @@ class ObjectChange:
 
         return {"status": self.status, "moved": self.moved, "displacement_m": self.displacement_m,
                 "reference_position": point(self.reference_position), "position": point(self.position),
-                "transform": None if self.motion is None else self.motion.to_payload(), "novelty": self.novelty}
+                "transform": None if self.motion is None else self.motion.to_payload(), "novelty": self.novelty,
+                "hidden_in_reference": self.hidden_in_reference}
 
 
 @dataclass(frozen=True)
@@ -299,7 +302,8 @@ def _with_matches(assignment: Assignment, matches: Mapping[int, int]) -> Assignm
 def verified_assignment(method: Method, state: AssociationState, other: ScoreMatrix | None, weight: float,
                         novel: frozenset[int], registrations: PairRegistrations,
                         min_overlap: float = DEFAULT_MIN_OVERLAP, rounds: int = 4,
-                        hidden: frozenset[int] = frozenset()) -> Assignment:
+                        hidden: frozenset[int] = frozenset(),
+                        hidden_in_reference: frozenset[int] = frozenset()) -> Assignment:
     """The method's assignment, with the geometric check of each match: a pair whose clouds do not cover each
     other (registration overlap below min_overlap: another shape or size; unless the new cloud is a partial view of
     the reference one, backed by most of its votes) or whose colours do not agree
@@ -319,12 +323,18 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
     object, the one whose cloud fits it better takes it. Last, an instance and a reference object both left
     without a match pair up when their clouds show the object from more sides, or the instance was glimpsed in a
-    few frames from one side (`left_over_matches`)."""
-    in_place = in_place_matches(state, registrations, min_overlap)
+    few frames from one side (`left_over_matches`).
+    A new instance in `hidden_in_reference` (byenc_ros.visibility.hidden_in_reference: where it stands, the
+    reference trial saw something no mask claimed) takes no id at all: it is the object the reference trial could
+    not see, none of its objects (scenes 8325, 8338: the look-alike of a moved object, under a cover in the
+    reference trial, took the moved object's id with 48-100 % of its votes)."""
+    in_place = {n: r for n, r in in_place_matches(state, registrations, min_overlap).items()
+                if n not in hidden_in_reference}
     taken = set(in_place.values()) | set(hidden)
     pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
               if (n in in_place or r in taken) and in_place.get(n) != r}
     novel = frozenset(n for n in novel - set(in_place) if not fits_majority(state, registrations, n, min_overlap))
+    novel |= hidden_in_reference & set(state.new_ids)
     unvoted = unvoted_pairs(state) - set(in_place.items()) if method.votes and method.provider else set()
     shares = fit_weighted_shares(state, registrations) if method.votes and method.name != "bye-majority" else None
     misfits: set[tuple[int, int]] = set()
@@ -349,8 +359,10 @@ def describe_changes(
     evidence: PlaceEvidence,
     moved_threshold_m: float = DEFAULT_MOVED_THRESHOLD_M,
     place_config: PlaceCheckConfig = PlaceCheckConfig(),
+    hidden_in_reference: frozenset[int] = frozenset(),
 ) -> ChangeReport:
-    """The open-world report of an assignment (see the module docstring)."""
+    """The open-world report of an assignment (see the module docstring); hidden_in_reference: the new instances
+    whose place the reference trial saw covered (byenc_ros.visibility.hidden_in_reference)."""
     objects = {}
     for new_id in assignment.new_ids:
         reference_id = assignment.reference_of(new_id)
@@ -368,7 +380,8 @@ def describe_changes(
                         else float(np.linalg.norm(position - reference_position)))
             status = "unknown" if distance is None else "moved" if distance > moved_threshold_m else "unchanged"
         objects[new_id] = ObjectChange(new_id, reference_id, status, position, reference_position, motion,
-                                       novelty_score(state.observation_distances(new_id)))
+                                       novelty_score(state.observation_distances(new_id)),
+                                       new_id in hidden_in_reference)
     unmatched = assignment.unmatched_reference_ids
     matched = set(assignment.matches)
     removed = tuple(r for r in unmatched if evidence.removed(r, place_config, matched))

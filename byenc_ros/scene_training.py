@@ -15,8 +15,9 @@ from byenc_ros.bank import MemoryBank
 from byenc_ros.checkpoint import EmbeddingModel
 from byenc_ros.frames import Frame
 from byenc_ros.mapping import InstanceMap, MapConfig, draw_top_down
-from byenc_ros.scene_model import BANK_NAME, MAP_DIR
+from byenc_ros.scene_model import BANK_NAME, MAP_DIR, REFERENCE_VIEWS_NAME
 from byenc_ros.training import TrainConfig, train_encoder
+from byenc_ros.visibility import ReferenceViewRecorder
 
 CONFIG_NAME = "train_config.yaml"
 SUMMARY_NAME = "training_summary.json"
@@ -49,10 +50,12 @@ def train_scene_model(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    instance_map = InstanceMap(map_config).integrate_all(frames)
+    views = ReferenceViewRecorder()
+    instance_map = InstanceMap(map_config).integrate_all(views.recorded(frames))
     if len(instance_map.instance_ids) < 2:
         raise ValueError(f"the reference trial shows {len(instance_map.instance_ids)} instance(s); need >= 2")
     instance_map.save(out_dir / MAP_DIR)
+    views.views().save(out_dir / REFERENCE_VIEWS_NAME)
     draw_top_down(instance_map.instance_clouds(), out_dir / MAP_DIR / "instance_map.png", "reference map")
     map_s = time.perf_counter() - started
     (out_dir / CONFIG_NAME).write_text(yaml.safe_dump(config.to_dict(), sort_keys=False))

@@ -20,13 +20,18 @@ stands where it stood, in nearly every view (under a cover, or missed by the seg
 there, and no new instance elsewhere takes its id (byenc_ros.open_world.verified_assignment). Dev scenes 7601-7610
 and 8111-8115 / 8211-8215: every object covered in the new trial 0.99-1.00 of its frames, every other object at
 most 0.40.
+The same check runs the other way round (`hidden_in_reference`): the new instance clouds projected into coarse views
+of the reference trial that the trainer keeps (`ReferenceViews`). A new instance whose place nearly every reference
+view found covered by something no mask claimed was most likely there all along, unseen (under a cover, or missed by
+the reference trial's segmenter): none of the reference objects.
 """
 
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Collection, Mapping
+from collections.abc import Collection, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -177,3 +182,93 @@ class PlaceChecker:
             self.evidence.add(reference_id, verdict, new_id)
         self.frames += 1
         return verdicts
+
+
+VIEW_WIDTH_PX = 80  # a reference view samples depth and masks every (image width // this) pixels
+MAX_REFERENCE_VIEWS = 1000  # views kept of a reference trial; a longer trial keeps every 2nd, 4th, ... frame
+
+
+@dataclass(frozen=True)
+class ReferenceViews:
+    """Coarse views of the reference trial for `hidden_in_reference`: per kept frame, the depth and whether a mask
+    claimed the pixel, sampled at the centre of every stride x stride block, with the intrinsics of the sampled
+    image and the camera pose."""
+
+    depth_m: np.ndarray  # (F, h, w) float16, 0 or NaN = invalid
+    masked: np.ndarray  # (F, h, w) bool
+    K: np.ndarray  # (F, 3, 3) float64
+    T_world_cam: np.ndarray  # (F, 4, 4) float64
+
+    def __len__(self) -> int:
+        return len(self.depth_m)
+
+    def frames(self) -> Iterator[Frame]:
+        """Each view as a Frame (no colours; instances: 1 where a mask was, else 0)."""
+        for index in range(len(self)):
+            depth = self.depth_m[index].astype(np.float32)
+            yield Frame(index, np.zeros((*depth.shape, 3), np.uint8), depth, self.masked[index].astype(np.int32),
+                        self.K[index], self.T_world_cam[index])
+
+    def save(self, path: Path) -> None:
+        np.savez_compressed(path, depth_m=self.depth_m, masked=self.masked, K=self.K, T_world_cam=self.T_world_cam)
+
+    @classmethod
+    def load(cls, path: Path) -> ReferenceViews:
+        with np.load(path) as data:
+            views = cls(data["depth_m"], data["masked"], data["K"], data["T_world_cam"])
+        if not (len(views.masked) == len(views.K) == len(views.T_world_cam) == len(views)
+                and views.masked.shape == views.depth_m.shape):
+            raise ValueError(f"{path}: the arrays of the reference views disagree in shape")
+        return views
+
+
+def coarse_view(frame: Frame, view_width_px: int = VIEW_WIDTH_PX) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(depth float16, masked bool, K) of a frame sampled every max(1, width // view_width_px) pixels, at the
+    centre of each block (K of the sampled image: pixel (u, v) of it is block (u, v))."""
+    stride = max(1, frame.width // view_width_px)
+    start = stride // 2
+    K = frame.K.astype(np.float64).copy()
+    K[:2] /= stride
+    return (frame.depth_m[start::stride, start::stride].astype(np.float16),
+            frame.instances[start::stride, start::stride] > 0, K)
+
+
+class ReferenceViewRecorder:
+    """Keeps a coarse view (`coarse_view`) of every frame it is shown, at most max_views: past that, every second
+    kept view is dropped and from then on only every second frame of those it would have kept is."""
+
+    def __init__(self, view_width_px: int = VIEW_WIDTH_PX, max_views: int = MAX_REFERENCE_VIEWS):
+        self.view_width_px, self.max_views = view_width_px, max_views
+        self._views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._interval, self._seen = 1, 0
+
+    def add(self, frame: Frame) -> None:
+        if self._seen % self._interval == 0:
+            self._views.append((*coarse_view(frame, self.view_width_px), frame.T_world_cam.astype(np.float64)))
+            if len(self._views) > self.max_views:
+                self._views, self._interval = self._views[::2], 2 * self._interval
+        self._seen += 1
+
+    def recorded(self, frames: Iterable[Frame]) -> Iterator[Frame]:
+        """The frames, each added on its way through."""
+        for frame in frames:
+            self.add(frame)
+            yield frame
+
+    def views(self) -> ReferenceViews:
+        if not self._views:
+            raise ValueError("no frames were recorded")
+        if len({depth.shape for depth, *_ in self._views}) > 1:
+            raise ValueError("the recorded frames differ in image size")
+        depth, masked, K, poses = (np.stack(parts) for parts in zip(*self._views, strict=True))
+        return ReferenceViews(depth, masked, K, poses)
+
+
+def hidden_in_reference(views: ReferenceViews, new_clouds: Mapping[int, np.ndarray],
+                        config: PlaceCheckConfig = PlaceCheckConfig()) -> frozenset[int]:
+    """New instances (world-frame clouds) whose place the reference views show covered by something no mask
+    claimed: `PlaceEvidence.hidden_in_place` with the trials' roles swapped (see the module docstring)."""
+    checker = PlaceChecker(new_clouds, config)
+    for frame in views.frames():
+        checker.update(frame)
+    return checker.evidence.hidden_in_place(config)

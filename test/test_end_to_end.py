@@ -216,7 +216,8 @@ def test_final_assignment_equals_the_offline_evaluation(live: LiveRun, offline: 
     live_objects, offline_objects = ({o["new_id"]: o for o in p["objects"]} for p in (final, offline))
     for new_id, expected in offline_objects.items():
         got = live_objects[new_id]
-        assert (got["status"], got["moved"]) == (expected["status"], expected["moved"]), new_id
+        assert (got["status"], got["moved"], got["hidden_in_reference"]) == \
+            (expected["status"], expected["moved"], expected["hidden_in_reference"]), new_id
         for key in ("position", "reference_position"):
             assert (got[key] is None) == (expected[key] is None), (new_id, key)
             if expected[key] is not None:
@@ -244,7 +245,8 @@ def test_the_open_world_report_agrees_with_the_scene(offline: dict, scene: Path,
     """The simulated scene adds one object and removes two (one of them seen in the reference trial). Given the
     true assignment, the report on the rendered trial finds the removed object and every move; the evaluator's
     own report (tiny model: too small a bank for novelty, so closed world) never calls a present object removed,
-    and its correctly matched objects are moved exactly when they moved."""
+    and its correctly matched objects are moved exactly when they moved; it finds no object where the reference
+    trial saw something no mask claimed that the reference trial did show."""
     gt = json.loads((scene / "gt.json").read_text())
     scene_model = SceneModel.load(model, "cpu")
     trial = associate_trial(scene_model, TrialReader(scene / "new"))
@@ -260,6 +262,10 @@ def test_the_open_world_report_agrees_with_the_scene(offline: dict, scene: Path,
     status = {o["new_id"]: (o["reference_id"], o["moved"]) for o in offline["objects"]}
     matched = [o for o in gt["objects"] if status[o["new_id"]][0] == o["reference_id"]]
     assert len(matched) >= 3 and all(status[o["new_id"]][1] == o["moved"] for o in matched)
+    # the trainer kept a coarse view of every reference frame; an instance found where the reference trial saw
+    # something no mask claimed is one that trial never showed
+    assert scene_model.reference_views is not None and len(scene_model.reference_views) == 50
+    assert {o["new_id"] for o in offline["objects"] if o["hidden_in_reference"]} <= set(gt["hidden_in_reference"])
 
 
 def kill_and_restart(name: str, after_frames: int, offset: int) -> Callable[[list[NodeProcess], Path], None]:

@@ -42,7 +42,15 @@ from byenc_ros.open_world import (
     verified_assignment,
 )
 from byenc_ros.registration import register
-from byenc_ros.visibility import PlaceCheckConfig, PlaceChecker, PlaceEvidence
+from byenc_ros.visibility import (
+    PlaceCheckConfig,
+    PlaceChecker,
+    PlaceEvidence,
+    ReferenceViewRecorder,
+    ReferenceViews,
+    coarse_view,
+    hidden_in_reference,
+)
 from byenc_ros.wire import PayloadError, associations_payload, parse_place_checks, place_checks_payload, validate
 
 RNG = np.random.default_rng(4)
@@ -552,6 +560,61 @@ def test_an_object_hidden_in_its_old_place_keeps_its_id_from_a_moved_look_alike(
     assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).matches == {10: 1}
     assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations,
                                hidden=evidence.hidden_in_place(config)).matches == {10: 2}
+
+
+def test_coarse_reference_views_give_the_verdicts_of_the_full_frames_and_survive_a_save(tmp_path):
+    at_2m = box_surface(np.array([2.0, 0.0, 0.0]), np.array([0.05, 0.1, 0.1]), 500, (0.5, 0.5, 0.5))
+    frames = [wall_frame(4.0, 0), wall_frame(1.95, 1, instance_id=7), wall_frame(1.95, 2), wall_frame(1.0, 3)]
+    recorder = ReferenceViewRecorder(view_width_px=16)  # 64 px wide: every 4th pixel
+    for frame in recorder.recorded(frames):
+        assert coarse_view(frame, 16)[0].shape == (12, 16)
+    recorder.views().save(tmp_path / "views.npz")
+    views = ReferenceViews.load(tmp_path / "views.npz")
+    full, coarse = PlaceChecker({1: at_2m}), PlaceChecker({1: at_2m})
+    for frame, view in zip(frames, views.frames(), strict=True):
+        assert coarse.frame_verdicts(view) == {key: (verdict, None if new_id is None else min(new_id, 1))
+                                               for key, (verdict, new_id) in full.frame_verdicts(frame).items()}
+    # past max_views, every second view goes and from then on every second frame is kept: frames 0-4 -> 0, 2, 4;
+    # 6, 8 -> 0, 4, 8
+    few = ReferenceViewRecorder(view_width_px=16, max_views=4)
+    for stamp in range(10):
+        few.add(wall_frame(1.0 + stamp, stamp))
+    np.testing.assert_allclose(few.views().depth_m[:, 0, 0], [1.0, 5.0, 9.0])
+
+
+def test_an_instance_where_the_reference_trial_saw_an_unmasked_cover_takes_no_id_from_its_look_alike():
+    """Instance 20 stands where every reference view showed an unmasked surface above the floor (a cover over it):
+    the object the reference trial never saw, not the look-alike 1 that moved and has fewer of its votes."""
+    centre, half = np.array([1.0, 0.0, 0.05]), np.array([0.03, 0.03, 0.05])
+    covered_box = box_surface(centre, half, 2000, (0.8, 0.2, 0.2))
+    covered_box = covered_box[np.isclose(covered_box[:, 0], centre[0] - half[0])]  # the face the camera sees
+    elsewhere = moved(covered_box, yaw_motion(0.0, (0.0, 0.6, 0.0)))  # out of the views
+    recorder = ReferenceViewRecorder()
+    config = PlaceCheckConfig()
+    for _ in range(config.min_hidden_frames):
+        recorder.add(floor_frame([(centre + [0.0, 0.0, 0.0025], half + 0.005)]))
+    views = recorder.views()
+    assert hidden_in_reference(views, {20: covered_box, 21: elsewhere}) == {20}
+    free = ReferenceViewRecorder()
+    for _ in range(config.min_hidden_frames):
+        free.add(floor_frame([]))  # the place seen free: instance 20 arrived there
+    assert hidden_in_reference(free.views(), {20: covered_box}) == frozenset()
+    state = AssociationState([1, 2])
+    state.add_votes(20, [1] * 10)
+    state.add_votes(21, [1] * 7 + [2] * 3)
+    reference = {1: moved(covered_box, yaw_motion(0.0, (0.0, -0.6, 0.0))), 2: moved(L_SHAPE, yaw_motion(0, (3, 0, 0)))}
+    registrations = PairRegistrations({20: covered_box, 21: elsewhere}, reference)
+    bye = parse_method("bye")
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).matches == {20: 1}
+    hidden = hidden_in_reference(views, registrations.new_clouds)
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations,
+                               hidden_in_reference=hidden).matches == {21: 1}
+    assignment = verified_assignment(bye, state, None, 1.0, frozenset(), registrations, hidden_in_reference=hidden)
+    report = describe_changes(state, assignment, registrations, PlaceEvidence(), hidden_in_reference=hidden)
+    assert report.objects[20].status == "added" and report.objects[20].hidden_in_reference
+    payload = associations_payload(state, 5, 0, final=True, method="bye", assignment=assignment, changes=report)
+    validate(payload, "associations")
+    assert [o["hidden_in_reference"] for o in payload["objects"]] == [True, False]
 
 
 def test_of_two_instances_with_near_equal_shares_for_one_object_the_better_fitting_cloud_takes_it():

@@ -38,7 +38,7 @@ from byenc_ros.sim.simulator import (
     draw_lighting,
     simulate,
 )
-from byenc_ros.visibility import PlaceChecker
+from byenc_ros.visibility import PlaceChecker, ReferenceViewRecorder, hidden_in_reference
 
 SMALL = {"frames": 16, "width": 200, "height": 150, "num_objects": 12}
 GT_TAGS = {"near_duplicate", "near_duplicate_part", "near_duplicate_scale", "thin", "occluded"}
@@ -161,8 +161,10 @@ def test_added_and_removed_objects_are_labelled() -> None:
 def test_covers_hide_an_object_in_one_trial_and_its_place_is_not_found_free() -> None:
     """One object under a cover in the new trial (it stayed), one in the reference: no mask shows them there, gt
     says which, and the place checks of the new trial find the covered object's old place not free while they
-    find a removed object's old place free (clouds back-projected from the reference masks)."""
-    config = SimConfig(5, frames=40, width=320, height=240, num_objects=10, add=0, remove=1, cover=2,
+    find a removed object's old place free (clouds back-projected from the reference masks); the other way round,
+    the coarse reference views find the object covered in the reference trial where the new trial shows it, and
+    no other object of the new trial."""
+    config = SimConfig(9, frames=40, width=320, height=240, num_objects=10, add=0, remove=1, cover=2,
                        realism=Realism.easy())
     with SceneSimulator(config) as simulator:
         frames = {trial: list(simulator.frames(trial)) for trial in TRIALS}
@@ -187,6 +189,17 @@ def test_covers_hide_an_object_in_one_trial_and_its_place_is_not_found_free() ->
     assert evidence.occupied[ids["reference"][hidden_new]] >= checker.config.min_free_frames  # looked at
     assert not evidence.removed(ids["reference"][hidden_new], checker.config)
     assert evidence.removed(ids["reference"][removed], checker.config)
+    new_clouds: dict[int, list[np.ndarray]] = {}
+    for frame in frames["new"]:
+        points, instance = world_points(frame)
+        for new_id in np.unique(instance[instance > 0]).tolist():
+            new_clouds.setdefault(new_id, []).append(points[instance == new_id])
+    views = ReferenceViewRecorder()
+    for frame in frames["reference"]:
+        views.add(frame)
+    assert hidden_reference not in scene.moved  # seed 9: it stays where the cover hid it
+    assert hidden_in_reference(views.views(), {i: np.vstack(parts) for i, parts in new_clouds.items()}) == \
+        {ids["new"][hidden_reference]}
 
 
 def test_gt_motion_carries_an_object_from_its_reference_pose_to_its_new_one() -> None:

@@ -106,8 +106,10 @@ def main(argv: list[str] | None = None) -> int:
                     open_world.append(open_world_scores(scored_gt, assignment, changes, name))
                     if model_free:
                         reported_model_free.add(method)
+            hidden = ("" if model.reference_views is None else
+                      f"; {len(trial.hidden_in_reference)} where the reference trial saw something no mask claimed")
             print(f"{label}: {len(trial.state.new_ids)} new instances from {trial.frames} frames "
-                  f"({reader.stats.skipped_total} skipped)")
+                  f"({reader.stats.skipped_total} skipped){hidden}")
     except (BagError, CheckpointError, BankError, ScoreProviderError, ValueError, FileNotFoundError) as error:
         print(f"evaluate: {error}", file=sys.stderr)
         return 2

@@ -59,7 +59,7 @@ from byenc_ros.open_world import (
 from byenc_ros.ros_messages import association_markers
 from byenc_ros.scene_model import BANK_NAME, ReferenceScene
 from byenc_ros.scores import ScoreProviderError
-from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
+from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence, hidden_in_reference
 from byenc_ros.wire import (
     ASSOCIATIONS_TOPIC,
     FINALIZE_SERVICE,
@@ -152,6 +152,7 @@ class AssociationNode(Node):
         except (BankError, OSError, ValueError) as error:
             raise StartupError(f"association: cannot load model_dir {p.model_dir}: {error}") from error
         self.reference_clouds = reference.clouds
+        self.reference_views = reference.views
         self.reference_centroids = reference.bank.centroids
         self.bank = reference.bank
         self.novelty: NoveltyThreshold | None = None  # calibrated with the k of the first votes
@@ -340,20 +341,28 @@ class AssociationNode(Node):
 
     def publish(self, final: bool) -> dict:
         """Publish the current assignment (and markers); returns the payload. The final one also says what
-        moved (registering each matched pair) and which unmatched reference objects were removed; it waits for an
-        instance map still being scored."""
+        moved (registering each matched pair), which unmatched reference objects were removed and which new
+        instances the reference trial could not see (`hidden_in_reference`, over the model's reference views); it
+        waits for an instance map still being scored."""
         if final and not self._instances_worker.wait_idle(FINAL_SCORING_WAIT_S):
             self.get_logger().warning("the last instance map is still being scored: final assignment without it")
+        verified = final and self.params.novelty
+        with self._lock:
+            new_clouds = self.new_clouds
+        hidden_in_reference_ids = (hidden_in_reference(self.reference_views, new_clouds)
+                         if verified and self.reference_views is not None else frozenset())
         with self._lock:
             state = self.state if self.instance_merges is None else self.state.tracked(*self.instance_merges)
             novel = novel_ids(state, self.novelty)
-            registrations = PairRegistrations(self.new_clouds, self.reference_clouds)
+            registrations = PairRegistrations(new_clouds, self.reference_clouds)
             assignment = (verified_assignment(self.method, state, self.other, self.params.weight, novel,
-                                              registrations, hidden=self.evidence.hidden_in_place(PlaceCheckConfig()))
-                          if final and self.params.novelty
+                                              registrations, hidden=self.evidence.hidden_in_place(PlaceCheckConfig()),
+                                              hidden_in_reference=hidden_in_reference_ids)
+                          if verified
                           else method_assignment(self.method, state, self.other, self.params.weight, novel))
             changes = (describe_changes(state, assignment, registrations, self.evidence,
-                                        self.params.moved_threshold_m) if final else None)
+                                        self.params.moved_threshold_m, hidden_in_reference=hidden_in_reference_ids)
+                       if final else None)
             dropped = None if self.frame_counts is None else max(self.frame_counts.expected - self.frames, 0)
             payload = associations_payload(state, *self._stamp, final=final, method=self.method.name,
                                            assignment=assignment, frames=self.frames, changes=changes,
