@@ -214,7 +214,11 @@ class ReferenceViews:
 
     @classmethod
     def load(cls, path: Path) -> ReferenceViews:
+        """ValueError / OSError name the file."""
         with np.load(path) as data:
+            missing = {"depth_m", "masked", "K", "T_world_cam"} - set(data.files)
+            if missing:
+                raise ValueError(f"{path}: not reference views (no {', '.join(sorted(missing))})")
             views = cls(data["depth_m"], data["masked"], data["K"], data["T_world_cam"])
         if not (len(views.masked) == len(views.K) == len(views.T_world_cam) == len(views)
                 and views.masked.shape == views.depth_m.shape):
@@ -235,16 +239,21 @@ def coarse_view(frame: Frame, view_width_px: int = VIEW_WIDTH_PX) -> tuple[np.nd
 
 class ReferenceViewRecorder:
     """Keeps a coarse view (`coarse_view`) of every frame it is shown, at most max_views: past that, every second
-    kept view is dropped and from then on only every second frame of those it would have kept is."""
+    kept view is dropped and from then on only every second frame of those it would have kept is. A frame of
+    another image size than the first one kept is not kept (`skipped` counts them)."""
 
     def __init__(self, view_width_px: int = VIEW_WIDTH_PX, max_views: int = MAX_REFERENCE_VIEWS):
         self.view_width_px, self.max_views = view_width_px, max_views
         self._views: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
-        self._interval, self._seen = 1, 0
+        self._interval, self._seen, self.skipped = 1, 0, 0
 
     def add(self, frame: Frame) -> None:
         if self._seen % self._interval == 0:
-            self._views.append((*coarse_view(frame, self.view_width_px), frame.T_world_cam.astype(np.float64)))
+            view = (*coarse_view(frame, self.view_width_px), frame.T_world_cam.astype(np.float64))
+            if self._views and view[0].shape != self._views[0][0].shape:
+                self.skipped += 1
+            else:
+                self._views.append(view)
             if len(self._views) > self.max_views:
                 self._views, self._interval = self._views[::2], 2 * self._interval
         self._seen += 1
@@ -258,8 +267,6 @@ class ReferenceViewRecorder:
     def views(self) -> ReferenceViews:
         if not self._views:
             raise ValueError("no frames were recorded")
-        if len({depth.shape for depth, *_ in self._views}) > 1:
-            raise ValueError("the recorded frames differ in image size")
         depth, masked, K, poses = (np.stack(parts) for parts in zip(*self._views, strict=True))
         return ReferenceViews(depth, masked, K, poses)
 

@@ -580,6 +580,13 @@ def test_coarse_reference_views_give_the_verdicts_of_the_full_frames_and_survive
     for stamp in range(10):
         few.add(wall_frame(1.0 + stamp, stamp))
     np.testing.assert_allclose(few.views().depth_m[:, 0, 0], [1.0, 5.0, 9.0])
+    other_size = wall_frame(2.0)
+    other_size.depth_m = other_size.depth_m[:, :32]  # half as wide: its coarse view would not stack
+    recorder.add(other_size)
+    assert recorder.skipped == 1 and len(recorder.views()) == len(frames)
+    np.savez(tmp_path / "other.npz", depth_m=views.depth_m)
+    with pytest.raises(ValueError, match="other.npz: not reference views"):
+        ReferenceViews.load(tmp_path / "other.npz")
 
 
 def test_an_instance_where_the_reference_trial_saw_an_unmasked_cover_takes_no_id_from_its_look_alike():
