@@ -5,8 +5,9 @@ One function, `describe_changes`, makes the report for `evaluate` and the associ
 - new instances whose novelty score is above the calibrated threshold (byenc_ros.novelty) take no reference
   id: status "added" (the assignment leaves them out, see methods.method_assignment); so do those whose cloud
   does not fit the cloud of the reference object they were matched to, in shape or in colour
-  (`verified_assignment`), and those standing where the reference trial saw something no mask claimed
-  (`hidden_in_reference`: new to the model, though most likely there all along, unseen);
+  (`verified_assignment`); those standing where the reference trial saw something no mask claimed
+  (`hidden_in_reference`: most likely there all along, unseen) yield their ids to any other instance that wants
+  them;
 - a matched pair is registered (byenc_ros.registration): status "moved" when the motion carries the reference
   centroid farther than `moved_threshold_m`, else "unchanged";
 - an unmatched reference object is removed when the new trial looked at its old place and found it free, or
@@ -71,6 +72,11 @@ SEEN_MORE_MIN_SHARE = 0.2
 GLIMPSE_MAX_FRAMES = 5
 GLIMPSE_MIN_COVERAGE = 0.5
 GLIMPSE_MIN_SHARE = 0.9
+# a new instance standing where the reference trial saw something no mask claimed (`visibility.hidden_in_reference`)
+# has its scores in the Hungarian times this: it yields its reference ids to any other instance that scores them
+# (74 cached scenes: `bye` +2 objects with any weight of 0.01-0.5; taking no id at all lost 2 moved objects placed
+# where the reference trial's cover stood, fresh scenes 8358 and 8361)
+HIDDEN_IN_REFERENCE_WEIGHT = 0.05
 # pairs with at least this vote share are registered, and their share weighted by how well their clouds fit
 MIN_FIT_SHARE = 0.05
 MIN_FIT_QUALITY = 1e-3  # a registered pair keeps a positive share, however poor its fit
@@ -289,6 +295,14 @@ def fit_weighted_shares(state: AssociationState, registrations: PairRegistration
     return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
 
 
+def yielding(scores: ScoreMatrix, new_ids: frozenset[int]) -> ScoreMatrix:
+    """The scores with the rows of new_ids times HIDDEN_IN_REFERENCE_WEIGHT: in the Hungarian they give way to any
+    other instance that also scores their reference objects, and keep them when none does."""
+    rows = np.isin(scores.new_ids, list(new_ids))[:, None]
+    return ScoreMatrix(scores.new_ids, scores.reference_ids,
+                       np.where(rows, HIDDEN_IN_REFERENCE_WEIGHT * scores.scores, scores.scores))
+
+
 def _with_matches(assignment: Assignment, matches: Mapping[int, int]) -> Assignment:
     """The assignment with some pairs set (their new and reference ids taken by nobody else)."""
     matches = {n: r for n, r in matches.items() if n in assignment.new_ids}
@@ -325,18 +339,22 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     without a match pair up when their clouds show the object from more sides, or the instance was glimpsed in a
     few frames from one side (`left_over_matches`).
     A new instance in `hidden_in_reference` (byenc_ros.visibility.hidden_in_reference: where it stands, the
-    reference trial saw something no mask claimed) takes no id at all: it is the object the reference trial could
-    not see, none of its objects (scenes 8325, 8338: the look-alike of a moved object, under a cover in the
-    reference trial, took the moved object's id with 48-100 % of its votes)."""
+    reference trial saw something no mask claimed) is most likely the object the reference trial could not see:
+    it yields its reference ids to any other instance that scores them (`yielding`; scenes 8325, 8338: the
+    look-alike of a moved object, under a cover in the reference trial, took the moved object's id with 48-100 %
+    of its votes), keeping one only uncontested (fresh scenes 8358, 8361: a moved object placed where the
+    reference trial's cover stood). It takes no in-place or left-over match."""
     in_place = {n: r for n, r in in_place_matches(state, registrations, min_overlap).items()
                 if n not in hidden_in_reference}
     taken = set(in_place.values()) | set(hidden)
     pinned = {(n, r) for n in state.new_ids for r in state.reference_ids
               if (n in in_place or r in taken) and in_place.get(n) != r}
     novel = frozenset(n for n in novel - set(in_place) if not fits_majority(state, registrations, n, min_overlap))
-    novel |= hidden_in_reference & set(state.new_ids)
     unvoted = unvoted_pairs(state) - set(in_place.items()) if method.votes and method.provider else set()
     shares = fit_weighted_shares(state, registrations) if method.votes and method.name != "bye-majority" else None
+    if shares is not None and hidden_in_reference:
+        shares = yielding(shares, hidden_in_reference)
+        other = None if other is None else yielding(other, hidden_in_reference)
     misfits: set[tuple[int, int]] = set()
     for _ in range(rounds):
         assignment = method_assignment(method, state, other, weight, novel, unvoted | misfits | pinned, shares)
@@ -349,7 +367,8 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
         assignment = method_assignment(method, state, other, weight, novel | {new_id for new_id, _ in misfits},
                                        unvoted | misfits | pinned, shares)
     assignment = _with_matches(assignment, in_place)
-    return _with_matches(assignment, left_over_matches(state, registrations, assignment, novel, hidden))
+    return _with_matches(assignment, left_over_matches(state, registrations, assignment,
+                                                       novel | hidden_in_reference, hidden))
 
 
 def describe_changes(

@@ -591,7 +591,9 @@ def test_coarse_reference_views_give_the_verdicts_of_the_full_frames_and_survive
 
 def test_an_instance_where_the_reference_trial_saw_an_unmasked_cover_takes_no_id_from_its_look_alike():
     """Instance 20 stands where every reference view showed an unmasked surface above the floor (a cover over it):
-    the object the reference trial never saw, not the look-alike 1 that moved and has fewer of its votes."""
+    most likely the object the reference trial never saw, so it yields the id of its look-alike 1 to the moved
+    instance 21, which has fewer of its votes for it; uncontested, it keeps it (a moved object 1 placed where the
+    cover stood)."""
     centre, half = np.array([1.0, 0.0, 0.05]), np.array([0.03, 0.03, 0.05])
     covered_box = box_surface(centre, half, 2000, (0.8, 0.2, 0.2))
     covered_box = covered_box[np.isclose(covered_box[:, 0], centre[0] - half[0])]  # the face the camera sees
@@ -616,6 +618,9 @@ def test_an_instance_where_the_reference_trial_saw_an_unmasked_cover_takes_no_id
     hidden = hidden_in_reference(views, registrations.new_clouds)
     assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations,
                                hidden_in_reference=hidden).matches == {21: 1}
+    alone = state.restricted([20])
+    assert verified_assignment(bye, alone, None, 1.0, frozenset(), registrations,
+                               hidden_in_reference=hidden).matches == {20: 1}
     assignment = verified_assignment(bye, state, None, 1.0, frozenset(), registrations, hidden_in_reference=hidden)
     report = describe_changes(state, assignment, registrations, PlaceEvidence(), hidden_in_reference=hidden)
     assert report.objects[20].status == "added" and report.objects[20].hidden_in_reference
