@@ -350,7 +350,7 @@ class AssociationNode(Node):
         with self._lock:
             new_clouds = self.new_clouds
         hidden_in_reference_ids = (hidden_in_reference(self.reference_views, new_clouds)
-                         if verified and self.reference_views is not None else frozenset())
+                                   if verified and self.reference_views is not None else frozenset())
         with self._lock:
             state = self.state if self.instance_merges is None else self.state.tracked(*self.instance_merges)
             novel = novel_ids(state, self.novelty)
