@@ -72,6 +72,16 @@ SEEN_MORE_MIN_SHARE = 0.2
 GLIMPSE_MAX_FRAMES = 5
 GLIMPSE_MIN_COVERAGE = 0.5
 GLIMPSE_MIN_SHARE = 0.9
+# and so does such a pair, with any votes or none, whose clouds cover each other at least ALIKE_MIN_OVERLAP, whose
+# colours agree at least ALIKE_MIN_COLOUR and whose heights (`cloud_height`) differ by at most ALIKE_MAX_HEIGHT_CHANGE
+# of the reference one's: the encoder sent its votes elsewhere, the clouds say it is that object (84 cached scenes,
+# 1426 objects: `bye` 1384 -> 1395, no scene losing one, overlap 0.80-0.84 and colours 0.90-0.95 giving 1393-1396;
+# 14 fresh scenes: 248 -> 249 of 254; the height check turned away all 4 other pairs of that overlap and colour,
+# 19-86 % apart, and keeps `scale` twins, 15-20 % apart, from taking each other's left-over ids)
+ALIKE_MIN_OVERLAP = 0.82
+ALIKE_MIN_COLOUR = 0.9
+ALIKE_MAX_HEIGHT_CHANGE = 0.1
+MIN_HEIGHT_M = 1e-3  # the height a flat cloud is compared with
 # a new instance standing where the reference trial saw something no mask claimed (`visibility.hidden_in_reference`)
 # has its scores in the Hungarian times this: it yields its reference ids to any other instance that scores them
 # (74 cached scenes: `bye` +2 objects with any weight of 0.01-0.5; taking no id at all lost 2 moved objects placed
@@ -163,6 +173,11 @@ class PairRegistrations:
         new, reference = self._colours[0].get(int(new_id)), self._colours[1].get(int(reference_id))
         return None if new is None or reference is None else float(bhattacharyya(new[None], reference[None])[0, 0])
 
+    def height_change(self, new_id: int, reference_id: int) -> float:
+        """|new height / reference height - 1| of the pair's clouds (`cloud_height`; objects stay upright)."""
+        return abs(cloud_height(self.new_clouds[new_id]) / max(cloud_height(self.reference_clouds[reference_id]),
+                                                               MIN_HEIGHT_M) - 1.0)
+
     def misfit(self, new_id: int, reference_id: int, state: AssociationState,
                min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
         """Whether the pair's clouds show another object: their colours agree less than min_colour, or they cover
@@ -176,14 +191,22 @@ class PairRegistrations:
         return misshapen or (colour is not None and colour < min_colour)
 
 
+def cloud_height(cloud: np.ndarray) -> float:
+    """Vertical extent of a world-frame cloud between its 2nd and 98th percentile of z [m] (robust to a stray
+    point of depth noise)."""
+    low, high = np.percentile(cloud[:, 2], [2.0, 98.0])
+    return float(high - low)
+
+
 def is_partial_view(motion: RigidMotion, min_coverage: float = MIN_PARTIAL_COVERAGE) -> bool:
     """Whether the registered new cloud lies on the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covers
     at least min_coverage of it (reverse fitness): the same object seen from fewer sides."""
     return motion.fitness >= PARTIAL_VIEW_FITNESS and motion.reverse_fitness >= min_coverage
 
 
-def one_to_one(candidates: list[tuple[float, int, int]]) -> dict[int, int]:
-    """(score, new id, reference id) candidates -> new id -> reference id, the higher score first, each id once."""
+def one_to_one(candidates: list[tuple[float | tuple[float, ...], int, int]]) -> dict[int, int]:
+    """(score, new id, reference id) candidates -> new id -> reference id, the higher score first (a tuple: by its
+    first value, ties by the next), each id once."""
     matches: dict[int, int] = {}
     for _, new_id, reference_id in sorted(candidates, reverse=True):
         if new_id not in matches and reference_id not in matches.values():
@@ -247,8 +270,11 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
     GLIMPSE_*): the reference cloud lies on the new one and covers most of it, the new trial having seen more of
     the object (fresh scene 8315: a duck, 821 points against 156, overlap 0.71, 25 % of its votes for itself); or
     the instance was glimpsed in a few frames, its cloud lying on part of the reference one (scene 8327: a toy cube
-    seen in 4 frames, covering 0.58 of its reference cloud, 97 % of its votes for it). new id -> reference id, the
-    larger vote share first; novel new instances and hidden reference objects take no part."""
+    seen in 4 frames, covering 0.58 of its reference cloud, 97 % of its votes for it); or, with any votes or none,
+    the clouds cover each other nearly as well as the overlap bar asks, in the same colours and height (ALIKE_*;
+    fresh scene 8341: a moved object with none of its 240 votes for itself, overlap 0.95, colours 0.96). new id ->
+    reference id, the larger vote share first, then the larger overlap; novel new instances and hidden reference
+    objects take no part."""
     free = set(assignment.unmatched_reference_ids) - hidden
     candidates = []
     for new_id in assignment.unmatched_new_ids:
@@ -257,18 +283,22 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
         glimpsed = state.observations(new_id) <= GLIMPSE_MAX_FRAMES
         for reference_id in free:
             share = state.vote_share(new_id, reference_id)
-            if share < SEEN_MORE_MIN_SHARE:
-                continue
-            motion = registrations.motion(new_id, reference_id)
             colour = registrations.colour_agreement(new_id, reference_id)
-            if motion is None or colour is None:
+            if colour is None or colour < DEFAULT_MIN_COLOUR:
                 continue
-            seen_more = (motion.reverse_fitness >= SEEN_MORE_FITNESS and motion.fitness >= SEEN_MORE_COVERAGE
-                         and colour >= SEEN_MORE_MIN_COLOUR)
-            seen_less = (glimpsed and share >= GLIMPSE_MIN_SHARE and colour >= DEFAULT_MIN_COLOUR
-                         and is_partial_view(motion, GLIMPSE_MIN_COVERAGE))
-            if seen_more or seen_less:
-                candidates.append((share, new_id, reference_id))
+            alike_colour_and_height = (colour >= ALIKE_MIN_COLOUR
+                                       and registrations.height_change(new_id, reference_id) <= ALIKE_MAX_HEIGHT_CHANGE)
+            if share < SEEN_MORE_MIN_SHARE and not alike_colour_and_height:
+                continue  # no clause can hold: spare the registration
+            motion = registrations.motion(new_id, reference_id)
+            if motion is None:
+                continue
+            seen_more = (share >= SEEN_MORE_MIN_SHARE and motion.reverse_fitness >= SEEN_MORE_FITNESS
+                         and motion.fitness >= SEEN_MORE_COVERAGE and colour >= SEEN_MORE_MIN_COLOUR)
+            seen_less = (glimpsed and share >= GLIMPSE_MIN_SHARE and is_partial_view(motion, GLIMPSE_MIN_COVERAGE))
+            alike = alike_colour_and_height and motion.overlap >= ALIKE_MIN_OVERLAP
+            if seen_more or seen_less or alike:
+                candidates.append(((share, motion.overlap), new_id, reference_id))
     return one_to_one(candidates)
 
 
@@ -337,7 +367,8 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
     object, the one whose cloud fits it better takes it. Last, an instance and a reference object both left
     without a match pair up when their clouds show the object from more sides, or the instance was glimpsed in a
-    few frames from one side (`left_over_matches`).
+    few frames from one side, or their clouds fit in shape, colour and height whatever the votes say
+    (`left_over_matches`).
     A new instance in `hidden_in_reference` (byenc_ros.visibility.hidden_in_reference: where it stands, the
     reference trial saw something no mask claimed) is most likely the object the reference trial could not see:
     it yields its reference ids to any other instance that scores them (`yielding`; scenes 8325, 8338: the

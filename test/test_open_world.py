@@ -18,6 +18,9 @@ from byenc_ros.frames import Frame
 from byenc_ros.methods import method_assignment, parse_method
 from byenc_ros.novelty import calibrate_novelty, novelty_score
 from byenc_ros.open_world import (
+    ALIKE_MAX_HEIGHT_CHANGE,
+    ALIKE_MIN_COLOUR,
+    ALIKE_MIN_OVERLAP,
     DEFAULT_MIN_COLOUR,
     DEFAULT_MIN_OVERLAP,
     FIT_WEIGHT_EXPONENT,
@@ -488,10 +491,10 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_takes_its_le
              for r in (2, 3, 4, 5)}
     new_boxes = {10 + r: box for r, box in boxes.items()}
     whole = moved(L_SHAPE, yaw_motion(50.0, (0.5, -1.0, 0.0)))
-    reference = {1: L_SHAPE[L_SHAPE[:, 1] < 2.04], **boxes}
+    reference = {1: L_SHAPE[L_SHAPE[:, 1] < 2.03], **boxes}
     registrations = PairRegistrations({10: whole, **new_boxes}, reference)
     motion = registrations.motion(10, 1)
-    assert motion.overlap < DEFAULT_MIN_OVERLAP and not is_partial_view(motion)
+    assert motion.overlap < ALIKE_MIN_OVERLAP and not is_partial_view(motion)
     assert motion.reverse_fitness >= SEEN_MORE_FITNESS and motion.fitness >= SEEN_MORE_COVERAGE
 
     def votes(for_the_l: int) -> AssociationState:
@@ -540,6 +543,37 @@ def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id
     # seen in more frames, a view this partial is another object; so it is with 0.8 of the votes
     for other in (votes(GLIMPSE_MAX_FRAMES + 1, 10), votes(3, 8)):
         assert verified_assignment(bye, other, None, 1.0, frozenset(), registrations).reference_of(10) is None
+
+
+def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_colour_and_height_fit():
+    # a moved L shape, all of its votes for a box that the box's own instance takes; four boxes in both trials,
+    # for the colour check
+    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
+             for r in (2, 3, 4, 5)}
+    new_boxes = {10 + r: box for r, box in boxes.items()}
+    motion = yaw_motion(50.0, (0.5, -1.0, 0.0))
+    state = AssociationState([1, 2, 3, 4, 5])
+    state.add_votes(10, [2] * 10)
+    for r in (2, 3, 4, 5):
+        state.add_votes(10 + r, [r] * 10)
+    bye, majority = parse_method("bye"), parse_method("bye-majority")
+
+    def reference_of_10(new_cloud: np.ndarray, **kwargs) -> list[int | None]:
+        registrations = PairRegistrations({10: new_cloud, **new_boxes}, {1: L_SHAPE, **boxes})
+        return [verified_assignment(method, state, None, 1.0, frozenset(), registrations, **kwargs).reference_of(10)
+                for method in (bye, majority)]
+
+    whole = moved(L_SHAPE[::2], motion)
+    assert reference_of_10(whole) == [1, 1]
+    # not when 1 is hidden in its old place, nor a twin 18 % taller, nor an object of that shape in another colour
+    assert reference_of_10(whole, hidden=frozenset({1})) == [None, None]
+    taller = moved(np.hstack([L_SHAPE[::2, :3] * [1.0, 1.0, 1.18], L_SHAPE[::2, 3:]]), motion)
+    twin = PairRegistrations({10: taller, **new_boxes}, {1: L_SHAPE, **boxes})
+    assert twin.motion(10, 1).overlap >= ALIKE_MIN_OVERLAP and twin.colour_agreement(10, 1) >= ALIKE_MIN_COLOUR
+    assert twin.height_change(10, 1) > ALIKE_MAX_HEIGHT_CHANGE
+    assert reference_of_10(taller) == [None, None]
+    repainted = np.hstack([whole[:, :3], np.tile((0.2, 0.3, 0.9), (len(whole), 1))])
+    assert reference_of_10(repainted) == [None, None]
 
 
 def test_an_object_hidden_in_its_old_place_keeps_its_id_from_a_moved_look_alike():
