@@ -650,12 +650,11 @@ def test_an_instance_where_the_reference_trial_saw_an_unmasked_cover_takes_no_id
     bye = parse_method("bye")
     assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).matches == {20: 1}
     hidden = hidden_in_reference(views, registrations.new_clouds)
-    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations,
-                               hidden_in_reference=hidden).matches == {21: 1}
+    assignment = verified_assignment(bye, state, None, 1.0, frozenset(), registrations, hidden_in_reference=hidden)
+    assert assignment.matches == {21: 1}
     alone = state.restricted([20])
     assert verified_assignment(bye, alone, None, 1.0, frozenset(), registrations,
                                hidden_in_reference=hidden).matches == {20: 1}
-    assignment = verified_assignment(bye, state, None, 1.0, frozenset(), registrations, hidden_in_reference=hidden)
     report = describe_changes(state, assignment, registrations, PlaceEvidence(), hidden_in_reference=hidden)
     assert report.objects[20].status == "added" and report.objects[20].hidden_in_reference
     payload = associations_payload(state, 5, 0, final=True, method="bye", assignment=assignment, changes=report)
