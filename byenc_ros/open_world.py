@@ -16,6 +16,7 @@ One function, `describe_changes`, makes the report for `evaluate` and the associ
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
@@ -59,7 +60,9 @@ IN_PLACE_MIN_COLOUR = 0.9
 # SEEN_MORE_MIN_COLOUR and at least SEEN_MORE_MIN_SHARE of its votes for it, is that object, seen from more sides
 # than in the reference trial (`left_over_matches`; 32 cached scenes: 4 such true pairs, shares 0.24-0.41,
 # reverse fitness 0.96-1.00, coverage 0.71-0.87; every other left-over pair with that share and fit had colours
-# <= 0.79, or reverse fitness <= 0.95)
+# <= 0.79, or reverse fitness <= 0.95); nor is such a pair a misfit for the overlap bar (`seen_from_more_sides`;
+# 108 cached scenes, 1854 objects: `bye` 1817 -> 1820, `bye+appearance` 1814 -> 1817, no scene losing one: fresh
+# scene 8389, a toy prism with 67 % of its votes for itself, overlap 0.85, took an id with 5 % of them instead)
 SEEN_MORE_FITNESS = 0.96
 SEEN_MORE_COVERAGE = 0.7
 SEEN_MORE_MIN_COLOUR = 0.9
@@ -93,6 +96,14 @@ MIN_FIT_QUALITY = 1e-3  # a registered pair keeps a positive share, however poor
 # and the weight is the fit quality to this power (dev scenes 7601-7610, 8111-8115, 8211-8215, 378 objects: `bye`
 # 367 right with the power 1, 369 with 1.5, 370 with 2 and 3, no scene losing an object)
 FIT_WEIGHT_EXPONENT = 2.0
+# and times exp(-(h / FIT_HEIGHT_SCALE)^2), h the pair's `height_change` against a reference height of at least
+# FIT_MIN_HEIGHT_M: of two twins that differ only in size, the one of the reference cloud's height takes its id (the
+# fits alone barely tell them apart: overlap 0.90-0.96 for the wrong twin against 0.97-1.00). Heights under 5 cm are
+# mostly depth noise and a thin object's tilt, so their change is taken against 5 cm. 108 cached scenes (7601-7612,
+# 8301-8396), 1854 objects: `bye` 1811 -> 1817, `bye+appearance` 1811 -> 1814, one scene losing an object (8317, a
+# thin occluded object whose clouds are 38 % apart in height); the scale 0.2 gave 1814, the factor 1 - h 1815
+FIT_HEIGHT_SCALE = 0.3
+FIT_MIN_HEIGHT_M = 0.05
 
 
 @dataclass(frozen=True)
@@ -173,22 +184,32 @@ class PairRegistrations:
         new, reference = self._colours[0].get(int(new_id)), self._colours[1].get(int(reference_id))
         return None if new is None or reference is None else float(bhattacharyya(new[None], reference[None])[0, 0])
 
-    def height_change(self, new_id: int, reference_id: int) -> float:
-        """|new height / reference height - 1| of the pair's clouds (`cloud_height`; objects stay upright)."""
-        return abs(cloud_height(self.new_clouds[new_id]) / max(cloud_height(self.reference_clouds[reference_id]),
-                                                               MIN_HEIGHT_M) - 1.0)
+    def height_change(self, new_id: int, reference_id: int, min_height: float = MIN_HEIGHT_M) -> float:
+        """|new height - reference height| / max(reference height, min_height) of the pair's clouds
+        (`cloud_height`; objects stay upright)."""
+        reference_height = cloud_height(self.reference_clouds[reference_id])
+        return abs(cloud_height(self.new_clouds[new_id]) - reference_height) / max(reference_height, min_height)
 
     def misfit(self, new_id: int, reference_id: int, state: AssociationState,
                min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
         """Whether the pair's clouds show another object: their colours agree less than min_colour, or they cover
-        each other less than min_overlap (another shape or size) and the new cloud is no partial view of the
-        reference one backed by PARTIAL_VIEW_MIN_SHARE of new_id's votes in `state` (`is_partial_view`). False
-        when a cloud is missing or small."""
+        each other less than min_overlap (another shape or size), the new cloud is no partial view of the
+        reference one backed by PARTIAL_VIEW_MIN_SHARE of new_id's votes in `state` (`is_partial_view`) and
+        the new trial did not see more of it (`seen_from_more_sides`). False when a cloud is missing or small."""
         motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
+        share = state.vote_share(new_id, reference_id)
         misshapen = (motion is not None and motion.overlap < min_overlap
-                     and not (is_partial_view(motion)
-                              and state.vote_share(new_id, reference_id) >= PARTIAL_VIEW_MIN_SHARE))
+                     and not (is_partial_view(motion) and share >= PARTIAL_VIEW_MIN_SHARE)
+                     and not (colour is not None and seen_from_more_sides(motion, share, colour)))
         return misshapen or (colour is not None and colour < min_colour)
+
+
+def seen_from_more_sides(motion: RigidMotion, share: float, colour: float) -> bool:
+    """Whether the reference cloud lies on the registered new one and covers most of it (SEEN_MORE_FITNESS,
+    SEEN_MORE_COVERAGE), in the same colours and backed by the votes (SEEN_MORE_MIN_COLOUR, SEEN_MORE_MIN_SHARE):
+    the new trial saw more of the object."""
+    return (share >= SEEN_MORE_MIN_SHARE and motion.reverse_fitness >= SEEN_MORE_FITNESS
+            and motion.fitness >= SEEN_MORE_COVERAGE and colour >= SEEN_MORE_MIN_COLOUR)
 
 
 def cloud_height(cloud: np.ndarray) -> float:
@@ -293,8 +314,7 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
             motion = registrations.motion(new_id, reference_id)
             if motion is None:
                 continue
-            seen_more = (share >= SEEN_MORE_MIN_SHARE and motion.reverse_fitness >= SEEN_MORE_FITNESS
-                         and motion.fitness >= SEEN_MORE_COVERAGE and colour >= SEEN_MORE_MIN_COLOUR)
+            seen_more = seen_from_more_sides(motion, share, colour)
             seen_less = (glimpsed and share >= GLIMPSE_MIN_SHARE and is_partial_view(motion, GLIMPSE_MIN_COVERAGE))
             alike = alike_colour_and_height and motion.overlap >= ALIKE_MIN_OVERLAP
             if seen_more or seen_less or alike:
@@ -307,21 +327,30 @@ def fit_quality(motion: RigidMotion) -> float:
     return max(motion.overlap * (1.0 - motion.rmse / MAX_DISTANCE_M), MIN_FIT_QUALITY)
 
 
+def height_fit(height_change: float) -> float:
+    """How well a registered pair's heights agree, in (0, 1]: exp(-(height_change / FIT_HEIGHT_SCALE)^2)."""
+    return math.exp(-((height_change / FIT_HEIGHT_SCALE) ** 2))
+
+
 def fit_weighted_shares(state: AssociationState, registrations: PairRegistrations,
                         min_share: float = MIN_FIT_SHARE) -> ScoreMatrix:
-    """A_BYE with every vote share of at least min_share multiplied by its pair's `fit_quality` to the power
-    FIT_WEIGHT_EXPONENT (pairs that cannot be registered, or with smaller shares, as they are). Two new instances
-    that vote for one reference object with near-equal shares are told apart by which cloud fits it: fresh scene
-    5501, an added look-alike of a lego took the lego's id with 0.96 of its votes against the moved lego's 0.91,
-    while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs 0.70 cm); with the weights
-    it keeps its id."""
+    """A_BYE with every vote share of at least min_share multiplied by its pair's `height_fit` and `fit_quality`
+    to the power FIT_WEIGHT_EXPONENT (pairs that cannot be registered, or with smaller shares, as they are). Two new
+    instances that vote for one reference object with near-equal shares are told apart by which cloud fits it:
+    fresh scene 5501, an added look-alike of a lego took the lego's id with 0.96 of its votes against the moved
+    lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs 0.70 cm); with
+    the weights it keeps its id. So are `scale` twins, by their heights: fresh scene 8389, a twin the reference
+    trial never saw, 17 % taller, took its twin's id with 81 % of its votes against the twin's 51 %."""
     shares = state.probabilities()
     weighted = shares.scores.copy()
     for row, new_id in enumerate(shares.new_ids.tolist()):
         for col in np.flatnonzero(weighted[row] >= min_share):
-            motion = registrations.motion(new_id, int(shares.reference_ids[col]))
+            reference_id = int(shares.reference_ids[col])
+            motion = registrations.motion(new_id, reference_id)
             if motion is not None:
-                weighted[row, col] *= fit_quality(motion) ** FIT_WEIGHT_EXPONENT
+                weighted[row, col] *= (fit_quality(motion) ** FIT_WEIGHT_EXPONENT
+                                       * height_fit(registrations.height_change(new_id, reference_id,
+                                                                                FIT_MIN_HEIGHT_M)))
     return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
 
 

@@ -10,7 +10,7 @@ import math
 import numpy as np
 import pytest
 
-from byenc_ros import registration
+from byenc_ros import open_world, registration
 from byenc_ros.association import AssociationState, ScoreMatrix
 from byenc_ros.bank import MemoryBank
 from byenc_ros.evaluation import open_world_scores
@@ -23,6 +23,7 @@ from byenc_ros.open_world import (
     ALIKE_MIN_OVERLAP,
     DEFAULT_MIN_COLOUR,
     DEFAULT_MIN_OVERLAP,
+    FIT_MIN_HEIGHT_M,
     FIT_WEIGHT_EXPONENT,
     GLIMPSE_MAX_FRAMES,
     GLIMPSE_MIN_COVERAGE,
@@ -39,6 +40,7 @@ from byenc_ros.open_world import (
     fit_quality,
     fit_weighted_shares,
     fits_majority,
+    height_fit,
     in_place_matches,
     is_partial_view,
     novel_ids,
@@ -484,7 +486,7 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
     assert 10 not in in_place_matches(state, repainted)  # another object of that shape, standing where 1 stood
 
 
-def test_an_object_seen_from_more_sides_than_in_the_reference_trial_takes_its_left_over_id():
+def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id(monkeypatch: pytest.MonkeyPatch):
     # the reference trial saw the L shape from one side only; the new trial saw all of it, moved, and most of its
     # votes went to a box that its own instance takes; four boxes in both trials, for the colour check
     boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
@@ -506,8 +508,23 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_takes_its_le
 
     bye = parse_method("bye")
     state = votes(3)
-    assert registrations.misfit(10, 1, state)  # the overlap bar alone turns the pair away
+    assert not registrations.misfit(10, 1, state) and registrations.misfit(10, 1, votes(1))
     assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).reference_of(10) == 1
+    # a removed twin of the L, whole in the reference trial, with 1 of 20 votes: without the exemption from the
+    # overlap bar, the pair with 1 would be turned away and the twin, fitting closely, would take the instance (an
+    # added red box keeps both trials' colour balance)
+    twin_state = AssociationState([1, 2, 3, 4, 5, 6])
+    twin_state.add_votes(10, [1] * 5 + [6] + [2] * 14)
+    for r in (2, 3, 4, 5):
+        twin_state.add_votes(10 + r, [r] * 10)
+    twin_state.add_votes(16, [3] * 10)
+    twin = moved(L_SHAPE, yaw_motion(0.0, (0.0, 3.0, 0.0)))
+    red_box = box_surface(np.array([0.0, -3.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.8, 0.2, 0.2))
+    with_twin = PairRegistrations({10: whole, 16: red_box, **new_boxes}, {**reference, 6: twin})
+    assert verified_assignment(bye, twin_state, None, 1.0, frozenset(), with_twin).reference_of(10) == 1
+    monkeypatch.setattr(open_world, "seen_from_more_sides", lambda motion, share, colour: False)
+    assert verified_assignment(bye, twin_state, None, 1.0, frozenset(), with_twin).reference_of(10) == 6
+    monkeypatch.undo()
     # not with 1 vote in 10, nor when 10 is novel, nor when 1 is hidden in its old place
     assert verified_assignment(bye, votes(1), None, 1.0, frozenset(), registrations).reference_of(10) is None
     assert verified_assignment(bye, state, None, 1.0, frozenset({10}), registrations).reference_of(10) is None
@@ -683,6 +700,38 @@ def test_of_two_instances_with_near_equal_shares_for_one_object_the_better_fitti
     assert weighted.scores[1, 1] == shares.scores[1, 1]  # 1 / 30: below the share that is registered
     verified = verified_assignment(bye, state, None, 1.0, frozenset(), registrations)
     assert verified.reference_of(10) == 1 and verified.reference_of(11) != 1
+
+
+def test_of_two_twins_that_differ_only_in_height_the_one_of_the_reference_height_takes_their_id(
+        monkeypatch: pytest.MonkeyPatch):
+    # 1 is the L shape, 3 a cube; 11 is an added twin of 1, 18 % taller
+    noisy = L_SHAPE.copy()
+    noisy[:, :3] += np.random.default_rng(0).normal(0.0, 0.003, (len(L_SHAPE), 3))  # depth noise
+    taller = np.hstack([L_SHAPE[:, :3] * [1.0, 1.0, 1.18], L_SHAPE[:, 3:]])
+    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    state = AssociationState([1, 3])
+    state.add_votes(10, [1] * 6 + [3] * 4)  # 10 is the moved L shape: 0.6 of its votes for 1
+    state.add_votes(11, [1] * 8 + [3] * 2)  # the twin: 0.8 for 1
+    new = {10: moved(noisy, yaw_motion(40.0, (1.0, -1.0, 0.0))), 11: moved(taller, yaw_motion(-60.0, (-1.0, 1.0, 0.0)))}
+    registrations = PairRegistrations(new, {1: L_SHAPE, 3: cube})
+    right, wrong = registrations.motion(10, 1), registrations.motion(11, 1)
+    assert min(right.overlap, wrong.overlap) >= DEFAULT_MIN_OVERLAP
+    assert fit_quality(wrong) > 0.9 * fit_quality(right)  # the fits barely tell the twins apart
+    change = registrations.height_change(11, 1, FIT_MIN_HEIGHT_M)
+    assert change == pytest.approx(0.18, abs=0.01) and registrations.height_change(10, 1, FIT_MIN_HEIGHT_M) < 0.1
+    weighted = fit_weighted_shares(state, registrations)
+    assert weighted.scores[1, 0] == pytest.approx(0.8 * fit_quality(wrong) ** FIT_WEIGHT_EXPONENT * height_fit(change))
+    bye = parse_method("bye")
+    verified = verified_assignment(bye, state, None, 1.0, frozenset(), registrations)
+    assert verified.matches == {10: 1}  # and the twin is "added"
+    monkeypatch.setattr(open_world, "height_fit", lambda change: 1.0)
+    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).matches == {11: 1}
+    # a flat object's height change is taken against FIT_MIN_HEIGHT_M: 2 and 2.5 cm tall dominoes are 10 % apart
+    new_domino, reference_domino = (box_surface(np.zeros(3), np.array([0.05, 0.02, half_height]), 2000, (0.5, 0.5, 0.5))
+                                    for half_height in (0.0125, 0.01))
+    dominoes = PairRegistrations({10: new_domino}, {1: reference_domino})
+    assert dominoes.height_change(10, 1) == pytest.approx(0.25, abs=0.02)
+    assert dominoes.height_change(10, 1, FIT_MIN_HEIGHT_M) == pytest.approx(0.1, abs=0.01)
 
 
 def test_an_excluded_pair_never_matches_and_its_row_needs_a_positive_score():
