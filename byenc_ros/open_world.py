@@ -161,6 +161,7 @@ class PairRegistrations:
         self.new_clouds, self.reference_clouds = new_clouds, reference_clouds
         self._motions: dict[tuple[int, int], RigidMotion | None] = {}
         self._colours: tuple[dict[int, np.ndarray], dict[int, np.ndarray]] | None = None
+        self._heights: dict[tuple[bool, int], float] = {}
 
     def motion(self, new_id: int, reference_id: int) -> RigidMotion | None:
         key = (int(new_id), int(reference_id))
@@ -187,8 +188,15 @@ class PairRegistrations:
     def height_change(self, new_id: int, reference_id: int, min_height: float = MIN_HEIGHT_M) -> float:
         """|new height - reference height| / max(reference height, min_height) of the pair's clouds
         (`cloud_height`; objects stay upright)."""
-        reference_height = cloud_height(self.reference_clouds[reference_id])
-        return abs(cloud_height(self.new_clouds[new_id]) - reference_height) / max(reference_height, min_height)
+        reference_height = self._height(False, reference_id)
+        return abs(self._height(True, new_id) - reference_height) / max(reference_height, min_height)
+
+    def _height(self, new: bool, cloud_id: int) -> float:
+        """`cloud_height` of a new (or reference) cloud, computed once."""
+        key = (new, int(cloud_id))
+        if key not in self._heights:
+            self._heights[key] = cloud_height((self.new_clouds if new else self.reference_clouds)[cloud_id])
+        return self._heights[key]
 
     def misfit(self, new_id: int, reference_id: int, state: AssociationState,
                min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
