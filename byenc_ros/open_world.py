@@ -62,7 +62,8 @@ IN_PLACE_MIN_COLOUR = 0.9
 # reverse fitness 0.96-1.00, coverage 0.71-0.87; every other left-over pair with that share and fit had colours
 # <= 0.79, or reverse fitness <= 0.95); nor is such a pair a misfit for the overlap bar (`seen_from_more_sides`;
 # 108 cached scenes, 1854 objects: `bye` 1817 -> 1820, `bye+appearance` 1814 -> 1817, no scene losing one: fresh
-# scene 8389, a toy prism with 67 % of its votes for itself, overlap 0.85, took an id with 5 % of them instead)
+# scene 8389, a toy prism with 67 % of its votes for itself, overlap 0.85, took an id with 5 % of them instead;
+# fresh 8397-8436: no change)
 SEEN_MORE_FITNESS = 0.96
 SEEN_MORE_COVERAGE = 0.7
 SEEN_MORE_MIN_COLOUR = 0.9
@@ -101,7 +102,8 @@ FIT_WEIGHT_EXPONENT = 2.0
 # fits alone barely tell them apart: overlap 0.90-0.96 for the wrong twin against 0.97-1.00). Heights under 5 cm are
 # mostly depth noise and a thin object's tilt, so their change is taken against 5 cm. 108 cached scenes (7601-7612,
 # 8301-8396), 1854 objects: `bye` 1811 -> 1817, `bye+appearance` 1811 -> 1814, one scene losing an object (8317, a
-# thin occluded object whose clouds are 38 % apart in height); the scale 0.2 gave 1814, the factor 1 - h 1815
+# thin occluded object whose clouds are 38 % apart in height); the scale 0.2 gave 1814, the factor 1 - h 1815.
+# Fresh 8397-8436 (40 scenes, 686 objects): `bye` 662 -> 663, a `scale` twin on 8430, no scene losing one
 FIT_HEIGHT_SCALE = 0.3
 FIT_MIN_HEIGHT_M = 0.05
 
