@@ -25,7 +25,7 @@ import numpy as np
 from byenc_ros.association import Assignment, AssociationState, ScoreMatrix
 from byenc_ros.methods import MIN_CLOUD_POINTS, Method, method_assignment, usable_clouds
 from byenc_ros.novelty import NoveltyThreshold, novelty_score
-from byenc_ros.registration import MAX_DISTANCE_M, RigidMotion, register
+from byenc_ros.registration import MAX_DISTANCE_M, RigidMotion, register, size_gain
 from byenc_ros.scores import AppearanceScores, bhattacharyya
 from byenc_ros.visibility import PlaceCheckConfig, PlaceEvidence
 
@@ -106,6 +106,14 @@ FIT_WEIGHT_EXPONENT = 2.0
 # Fresh 8397-8436 (40 scenes, 686 objects): `bye` 662 -> 663, a `scale` twin on 8430, no scene losing one
 FIT_HEIGHT_SCALE = 0.3
 FIT_MIN_HEIGHT_M = 0.05
+# and times exp(-(g / FIT_SIZE_GAIN_SCALE)^2), g the pair's `size_gain` (how much better the reference cloud fits
+# the new one scaled to another size than at its own): a cloud's height is only as complete as its views (scene
+# 8449: three `scale` twins, the largest one's reference cloud 3.7 cm tall against 5.0 cm in the new trial, all
+# three with the wrong ids), the fit at each size measures the part both clouds show. 30 cached scenes (8437-8466,
+# 1166 registered pairs): gain 0 for half of the true pairs, <= 0.017 for 95 %, >= 0.05 for 2 %; `scale` twins
+# median 0.11, >= 0.05 for 76 %; `bye` 514 -> 518 of 524, `bye+appearance` 516 -> 519, no scene losing an object.
+# Fresh 8467-8486 (20 scenes, 327 objects): `bye` and `bye+appearance` 318 -> 319, a `scale` twin on 8482
+FIT_SIZE_GAIN_SCALE = 0.05
 
 
 @dataclass(frozen=True)
@@ -164,6 +172,7 @@ class PairRegistrations:
         self._motions: dict[tuple[int, int], RigidMotion | None] = {}
         self._colours: tuple[dict[int, np.ndarray], dict[int, np.ndarray]] | None = None
         self._heights: dict[tuple[bool, int], float] = {}
+        self._size_gains: dict[tuple[int, int], float] = {}
 
     def motion(self, new_id: int, reference_id: int) -> RigidMotion | None:
         key = (int(new_id), int(reference_id))
@@ -192,6 +201,14 @@ class PairRegistrations:
         (`cloud_height`; objects stay upright)."""
         reference_height = self._height(False, reference_id)
         return abs(self._height(True, new_id) - reference_height) / max(reference_height, min_height)
+
+    def size_gain(self, new_id: int, reference_id: int) -> float:
+        """`registration.size_gain` of a registered pair, computed once."""
+        key = (int(new_id), int(reference_id))
+        if key not in self._size_gains:
+            self._size_gains[key] = size_gain(self.reference_clouds[reference_id], self.new_clouds[new_id],
+                                              self.motion(new_id, reference_id))
+        return self._size_gains[key]
 
     def _height(self, new: bool, cloud_id: int) -> float:
         """`cloud_height` of a new (or reference) cloud, computed once."""
@@ -342,15 +359,21 @@ def height_fit(height_change: float) -> float:
     return math.exp(-((height_change / FIT_HEIGHT_SCALE) ** 2))
 
 
+def size_fit(gain: float) -> float:
+    """How well a registered pair's sizes agree, in (0, 1]: exp(-(size gain / FIT_SIZE_GAIN_SCALE)^2)."""
+    return math.exp(-((gain / FIT_SIZE_GAIN_SCALE) ** 2))
+
+
 def fit_weighted_shares(state: AssociationState, registrations: PairRegistrations,
                         min_share: float = MIN_FIT_SHARE) -> ScoreMatrix:
-    """A_BYE with every vote share of at least min_share multiplied by its pair's `height_fit` and `fit_quality`
-    to the power FIT_WEIGHT_EXPONENT (pairs that cannot be registered, or with smaller shares, as they are). Two new
-    instances that vote for one reference object with near-equal shares are told apart by which cloud fits it:
-    fresh scene 5501, an added look-alike of a lego took the lego's id with 0.96 of its votes against the moved
-    lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs 0.70 cm); with
-    the weights it keeps its id. So are `scale` twins, by their heights: fresh scene 8389, a twin the reference
-    trial never saw, 17 % taller, took its twin's id with 81 % of its votes against the twin's 51 %."""
+    """A_BYE with every vote share of at least min_share multiplied by its pair's `height_fit`, `size_fit` and
+    `fit_quality` to the power FIT_WEIGHT_EXPONENT (pairs that cannot be registered, or with smaller shares, as
+    they are). Two new instances that vote for one reference object with near-equal shares are told apart by
+    which cloud fits it: fresh scene 5501, an added look-alike of a lego took the lego's id with 0.96 of its votes
+    against the moved lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53
+    vs 0.70 cm); with the weights it keeps its id. So are `scale` twins, by their heights and by the size their
+    clouds fit best at: fresh scene 8389, a twin the reference trial never saw, 17 % taller, took its twin's id
+    with 81 % of its votes against the twin's 51 %."""
     shares = state.probabilities()
     weighted = shares.scores.copy()
     for row, new_id in enumerate(shares.new_ids.tolist()):
@@ -360,7 +383,8 @@ def fit_weighted_shares(state: AssociationState, registrations: PairRegistration
             if motion is not None:
                 weighted[row, col] *= (fit_quality(motion) ** FIT_WEIGHT_EXPONENT
                                        * height_fit(registrations.height_change(new_id, reference_id,
-                                                                                FIT_MIN_HEIGHT_M)))
+                                                                                FIT_MIN_HEIGHT_M))
+                                       * size_fit(registrations.size_gain(new_id, reference_id)))
     return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
 
 

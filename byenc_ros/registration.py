@@ -32,6 +32,8 @@ from scipy.spatial import cKDTree
 from byenc_ros.conversions import rotation_to_quaternion
 
 MAX_DISTANCE_M = 0.02  # default inlier distance of a registration: fitness and rmse are measured within it
+# the sizes `size_gain` tries: the reference cloud scaled by 0.75 ... 1 ... 1/0.75 in 11 steps of about 6 %
+SIZE_SCALES = tuple(0.75 ** (k / 5) for k in range(-5, 6))
 
 
 @dataclass(frozen=True)
@@ -207,3 +209,38 @@ def _refined(new: np.ndarray, reference: np.ndarray, start: np.ndarray, voxel_si
     T = _icp(source, target, start, max_distance_m, iterations, upright)
     after = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
     return start if after.fitness < before.fitness else T
+
+
+def size_gain(reference: np.ndarray, new: np.ndarray, motion: RigidMotion, scales: tuple[float, ...] = SIZE_SCALES,
+              voxel_size_m: float = 0.01, max_distance_m: float = MAX_DISTANCE_M, rmse_weight: float = 0.5,
+              iterations: int = 10, density_share: float = 0.7) -> float:
+    """How much better the reference cloud fits the new one at another size than at its own: the reference cloud
+    moved by `motion`, scaled by each of `scales` about its centroid and fitted by upright ICP (kept unfitted when
+    the ICP runs off), scores the overlap of the two voxel clouds less rmse_weight times their inlier rmse as a
+    share of max_distance_m, both clouds `denoised`; the gain is the best score less the score at scale 1 (>= 0).
+    The same object fits best at its own size (gain 0), a twin of another size at 0.8-0.87 or 1.15-1.2 of it,
+    however partial the clouds (only their overlap is measured)."""
+    reference, new = (denoised(cloud, 1.5 * voxel_size_m, density_share) for cloud in (reference, new))
+    moved = np.asarray(reference[:, :3], np.float64) @ motion.transform[:3, :3].T + motion.transform[:3, 3]
+    centre = moved.mean(axis=0)
+    target = _point_cloud(new, voxel_size_m)
+    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
+    target_points = np.asarray(target.points)
+    target_tree = cKDTree(target_points)
+
+    def fit_score(points: np.ndarray) -> float:
+        forward, _ = target_tree.query(points)
+        reverse, _ = cKDTree(points).query(target_points)
+        inliers = np.concatenate([forward[forward < max_distance_m], reverse[reverse < max_distance_m]])
+        rmse = math.sqrt(float(np.mean(inliers ** 2))) if (forward < max_distance_m).any() else max_distance_m
+        overlap = min(float(np.mean(forward < max_distance_m)), float(np.mean(reverse < max_distance_m)))
+        return overlap - rmse_weight * rmse / max_distance_m
+
+    def score(scale: float) -> float:
+        source = _point_cloud((moved - centre) * scale + centre, voxel_size_m)
+        T = _upright_icp(source, target, np.eye(4), max_distance_m, iterations)
+        points = np.asarray(source.points)
+        return max(fit_score(points), fit_score(points @ T[:3, :3].T + T[:3, 3]))
+
+    scores = [score(scale) for scale in scales]
+    return max(scores) - scores[scales.index(1.0)]

@@ -44,9 +44,10 @@ from byenc_ros.open_world import (
     in_place_matches,
     is_partial_view,
     novel_ids,
+    size_fit,
     verified_assignment,
 )
-from byenc_ros.registration import register
+from byenc_ros.registration import register, size_gain
 from byenc_ros.visibility import (
     PlaceCheckConfig,
     PlaceChecker,
@@ -732,6 +733,34 @@ def test_of_two_twins_that_differ_only_in_height_the_one_of_the_reference_height
     dominoes = PairRegistrations({10: new_domino}, {1: reference_domino})
     assert dominoes.height_change(10, 1) == pytest.approx(0.25, abs=0.02)
     assert dominoes.height_change(10, 1, FIT_MIN_HEIGHT_M) == pytest.approx(0.1, abs=0.01)
+
+
+def test_of_two_twins_that_differ_only_in_size_the_one_fitting_at_the_reference_size_takes_it_when_heights_mislead(
+        monkeypatch: pytest.MonkeyPatch):
+    # reference 1: the L shape seen only above 3 cm (its foot occluded: 7 cm of its 10 cm height); 10 is the L shape
+    # moved and seen whole, 11 an added twin 0.83 of its size (8.3 cm tall: nearer the occluded reference's height)
+    base = np.array([1.04, 2.02, 0.0])
+    smaller = np.hstack([(L_SHAPE[:, :3] - base) * 0.83 + base, L_SHAPE[:, 3:]])
+    foot_occluded = L_SHAPE[L_SHAPE[:, 2] > 0.03]
+    cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
+    new = {10: moved(L_SHAPE, yaw_motion(40.0, (1.0, -1.0, 0.0))),
+           11: moved(smaller, yaw_motion(-60.0, (-1.0, 1.0, 0.0)))}
+    registrations = PairRegistrations(new, {1: foot_occluded, 3: cube})
+    assert registrations.height_change(10, 1, FIT_MIN_HEIGHT_M) > registrations.height_change(11, 1, FIT_MIN_HEIGHT_M)
+    right, twin = registrations.size_gain(10, 1), registrations.size_gain(11, 1)
+    assert right == 0.0 and twin > 0.08  # the whole object fits the occluded view best at its own size
+    assert twin == size_gain(foot_occluded, new[11], registrations.motion(11, 1))
+    state = AssociationState([1, 3])
+    state.add_votes(10, [1] * 6 + [3] * 4)
+    state.add_votes(11, [1] * 8 + [3] * 2)
+    weighted = fit_weighted_shares(state, registrations)
+    assert weighted.scores[1, 0] == pytest.approx(
+        0.8 * fit_quality(registrations.motion(11, 1)) ** FIT_WEIGHT_EXPONENT
+        * height_fit(registrations.height_change(11, 1, FIT_MIN_HEIGHT_M)) * size_fit(twin))
+    bye = parse_method("bye")
+    assert method_assignment(bye, state, None, shares=weighted).reference_of(10) == 1
+    monkeypatch.setattr(open_world, "size_fit", lambda gain: 1.0)
+    assert method_assignment(bye, state, None, shares=fit_weighted_shares(state, registrations)).reference_of(11) == 1
 
 
 def test_an_excluded_pair_never_matches_and_its_row_needs_a_positive_score():
