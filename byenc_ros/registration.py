@@ -79,6 +79,11 @@ def _point_cloud(points: np.ndarray, voxel_size_m: float) -> o3d.geometry.PointC
     return cloud.voxel_down_sample(voxel_size_m) if voxel_size_m > 0 else cloud
 
 
+def _estimate_normals(cloud: o3d.geometry.PointCloud, voxel_size_m: float) -> None:
+    """Normals of a voxel cloud (for point-to-plane ICP) from its neighbours within 3 voxels."""
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
+
+
 def denoised(cloud: np.ndarray, radius_m: float, density_share: float) -> np.ndarray:
     """The rows of an (N, >=3) cloud with at least density_share of the median neighbour count within radius_m."""
     counts = cKDTree(cloud[:, :3]).query_ball_point(cloud[:, :3], radius_m, return_length=True)
@@ -152,7 +157,7 @@ def register(reference: np.ndarray, new: np.ndarray, voxel_size_m: float = 0.01,
     reference, new = (denoised(cloud, 1.5 * voxel_size_m, density_share) for cloud in (reference, new))
     source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
     for cloud in (source, target):
-        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
+        _estimate_normals(cloud, voxel_size_m)
     source_centre, target_centre = np.asarray(source.get_center()), np.asarray(target.get_center())
     coloured = reference.shape[1] >= 6 and new.shape[1] >= 6
     source_colours = _colours(new, np.asarray(source.points)) if coloured else None
@@ -204,7 +209,7 @@ def _refined(new: np.ndarray, reference: np.ndarray, start: np.ndarray, voxel_si
     """A new -> reference transform polished by point-to-plane ICP at a finer scale (kept when no worse)."""
     source, target = _point_cloud(new, voxel_size_m), _point_cloud(reference, voxel_size_m)
     for cloud in (source, target):
-        cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
+        _estimate_normals(cloud, voxel_size_m)
     before = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, start)
     T = _icp(source, target, start, max_distance_m, iterations, upright)
     after = o3d.pipelines.registration.evaluate_registration(source, target, max_distance_m, T)
@@ -224,16 +229,17 @@ def size_gain(reference: np.ndarray, new: np.ndarray, motion: RigidMotion, scale
     moved = np.asarray(reference[:, :3], np.float64) @ motion.transform[:3, :3].T + motion.transform[:3, 3]
     centre = moved.mean(axis=0)
     target = _point_cloud(new, voxel_size_m)
-    target.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=3.0 * voxel_size_m, max_nn=20))
+    _estimate_normals(target, voxel_size_m)
     target_points = np.asarray(target.points)
     target_tree = cKDTree(target_points)
 
     def fit_score(points: np.ndarray) -> float:
         forward, _ = target_tree.query(points)
         reverse, _ = cKDTree(points).query(target_points)
-        inliers = np.concatenate([forward[forward < max_distance_m], reverse[reverse < max_distance_m]])
-        rmse = math.sqrt(float(np.mean(inliers ** 2))) if (forward < max_distance_m).any() else max_distance_m
-        overlap = min(float(np.mean(forward < max_distance_m)), float(np.mean(reverse < max_distance_m)))
+        forward_inliers, reverse_inliers = forward < max_distance_m, reverse < max_distance_m
+        inliers = np.concatenate([forward[forward_inliers], reverse[reverse_inliers]])
+        rmse = math.sqrt(float(np.mean(inliers ** 2))) if forward_inliers.any() else max_distance_m
+        overlap = min(float(np.mean(forward_inliers)), float(np.mean(reverse_inliers)))
         return overlap - rmse_weight * rmse / max_distance_m
 
     def score(scale: float) -> float:
