@@ -85,6 +85,14 @@ GLIMPSE_MIN_SHARE = 0.9
 ALIKE_MIN_OVERLAP = 0.82
 ALIKE_MIN_COLOUR = 0.9
 ALIKE_MAX_HEIGHT_CHANGE = 0.1
+# and, for a method with a score provider (`bye+appearance`), so does such a pair when the provider scores that
+# reference object the highest of all for the instance and the clouds cover each other at least PROVIDER_MIN_OVERLAP
+# with colours agreeing at least PROVIDER_MIN_COLOUR: the provider stands in for the votes the encoder sent elsewhere
+# (30 scenes 8497-8526, 523 objects: of the left-over pairs of an instance and its provider's first choice, neither
+# novel nor hidden, 3 true pairs with 0-73 % of their votes had overlaps 0.80-0.93 and colours 0.88-1.00; the other
+# one, colours 0.79)
+PROVIDER_MIN_OVERLAP = 0.78
+PROVIDER_MIN_COLOUR = 0.85
 MIN_HEIGHT_M = 1e-3  # the height a flat cloud is compared with
 # a new instance standing where the reference trial saw something no mask claimed (`visibility.hidden_in_reference`)
 # has its scores in the Hungarian times this: it yields its reference ids to any other instance that scores them
@@ -312,7 +320,8 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
 
 
 def left_over_matches(state: AssociationState, registrations: PairRegistrations, assignment: Assignment,
-                      novel: frozenset[int], hidden: frozenset[int]) -> dict[int, int]:
+                      novel: frozenset[int], hidden: frozenset[int],
+                      other: ScoreMatrix | None = None) -> dict[int, int]:
     """Pairs of a new instance and a reference object that `assignment` both left without a match, whose clouds
     fit as one object seen from other sides than the overlap bar allows for (the constants SEEN_MORE_* and
     GLIMPSE_*): the reference cloud lies on the new one and covers most of it, the new trial having seen more of
@@ -320,10 +329,15 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
     the instance was glimpsed in a few frames, its cloud lying on part of the reference one (scene 8327: a toy cube
     seen in 4 frames, covering 0.58 of its reference cloud, 97 % of its votes for it); or, with any votes or none,
     the clouds cover each other nearly as well as the overlap bar asks, in the same colours and height (ALIKE_*;
-    fresh scene 8341: a moved object with none of its 240 votes for itself, overlap 0.95, colours 0.96). new id ->
-    reference id, the larger vote share first, then the larger overlap; novel new instances and hidden reference
-    objects take no part."""
+    fresh scene 8341: a moved object with none of its 240 votes for itself, overlap 0.95, colours 0.96); or, with a
+    provider's scores `other`, the provider scores the object the highest of all for the instance and the clouds
+    nearly fit in the same colours (PROVIDER_*; scene 8510: a thin occluded `scale` twin with none of its votes for
+    itself, overlap 0.93, colours 1.00, heights 29 % apart). new id -> reference id, the larger vote share first,
+    then the larger overlap; novel new instances and hidden reference objects take no part."""
     free = set(assignment.unmatched_reference_ids) - hidden
+    provider_choice = {} if other is None else {
+        int(new_id): int(other.reference_ids[np.argmax(row)])
+        for new_id, row in zip(other.new_ids, other.scores, strict=True) if row.max() > 0}
     candidates = []
     for new_id in assignment.unmatched_new_ids:
         if new_id in novel:
@@ -336,7 +350,8 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
                 continue
             alike_colour_and_height = (colour >= ALIKE_MIN_COLOUR
                                        and registrations.height_change(new_id, reference_id) <= ALIKE_MAX_HEIGHT_CHANGE)
-            if share < SEEN_MORE_MIN_SHARE and not alike_colour_and_height:
+            chosen_by_provider = provider_choice.get(new_id) == reference_id and colour >= PROVIDER_MIN_COLOUR
+            if share < SEEN_MORE_MIN_SHARE and not alike_colour_and_height and not chosen_by_provider:
                 continue  # no clause can hold: spare the registration
             motion = registrations.motion(new_id, reference_id)
             if motion is None:
@@ -344,7 +359,8 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
             seen_more = seen_from_more_sides(motion, share, colour)
             seen_less = (glimpsed and share >= GLIMPSE_MIN_SHARE and is_partial_view(motion, GLIMPSE_MIN_COVERAGE))
             alike = alike_colour_and_height and motion.overlap >= ALIKE_MIN_OVERLAP
-            if seen_more or seen_less or alike:
+            provider_fit = chosen_by_provider and motion.overlap >= PROVIDER_MIN_OVERLAP
+            if seen_more or seen_less or alike or provider_fit:
                 candidates.append(((share, motion.overlap), new_id, reference_id))
     return one_to_one(candidates)
 
@@ -462,7 +478,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
                                        unvoted | misfits | pinned, shares)
     assignment = _with_matches(assignment, in_place)
     return _with_matches(assignment, left_over_matches(state, registrations, assignment,
-                                                       novel | hidden_in_reference, hidden))
+                                                       novel | hidden_in_reference, hidden, other))
 
 
 def describe_changes(

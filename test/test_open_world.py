@@ -31,6 +31,7 @@ from byenc_ros.open_world import (
     IN_PLACE_MIN_OVERLAP,
     MIN_GREY_WORLD_CLOUDS,
     MIN_PARTIAL_COVERAGE,
+    PROVIDER_MIN_OVERLAP,
     SEEN_MORE_COVERAGE,
     SEEN_MORE_FITNESS,
     ChangeReport,
@@ -592,6 +593,42 @@ def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_
     assert reference_of_10(taller) == [None, None]
     repainted = np.hstack([whole[:, :3], np.tile((0.2, 0.3, 0.9), (len(whole), 1))])
     assert reference_of_10(repainted) == [None, None]
+
+
+def test_with_a_score_provider_an_object_whose_votes_went_elsewhere_takes_the_left_over_id_the_provider_chooses():
+    # each trial saw another part of the moved L shape, so the clouds cover each other under the alike clause's bar;
+    # all of its votes went to a box that the box's own instance takes; four boxes in both trials, for the colour check
+    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
+             for r in (2, 3, 4, 5)}
+    new_boxes = {10 + r: box for r, box in boxes.items()}
+    seen = moved(L_SHAPE[L_SHAPE[:, 1] < 2.08], yaw_motion(50.0, (0.5, -1.0, 0.0)))
+    reference = {1: L_SHAPE[L_SHAPE[:, 0] > 0.95], **boxes}
+    registrations = PairRegistrations({10: seen, **new_boxes}, reference)
+    motion = registrations.motion(10, 1)
+    assert PROVIDER_MIN_OVERLAP <= motion.overlap < ALIKE_MIN_OVERLAP and not is_partial_view(motion)
+    state = AssociationState([1, 2, 3, 4, 5])
+    state.add_votes(10, [2] * 10)
+    for r in (2, 3, 4, 5):
+        state.add_votes(10 + r, [r] * 10)
+
+    def provider_scores(first_choice_of_10: int) -> ScoreMatrix:
+        scores = np.full((5, 5), 0.1)
+        scores[0, first_choice_of_10 - 1] = 0.6
+        for row in range(1, 5):
+            scores[row, row] = 0.6
+        return ScoreMatrix(np.array([10, 12, 13, 14, 15]), np.arange(1, 6), scores)
+
+    with_provider, bye = parse_method("bye+appearance"), parse_method("bye")
+    assert verified_assignment(with_provider, state, provider_scores(1), 0.15, frozenset(),
+                               registrations).reference_of(10) == 1
+    # not without a provider, nor when the provider prefers another object, nor in another colour
+    assert verified_assignment(bye, state, None, 0.15, frozenset(), registrations).reference_of(10) is None
+    assert verified_assignment(with_provider, state, provider_scores(3), 0.15, frozenset(),
+                               registrations).reference_of(10) is None
+    repainted = np.hstack([seen[:, :3], np.tile((0.2, 0.3, 0.9), (len(seen), 1))])
+    other_colour = PairRegistrations({10: repainted, **new_boxes}, reference)
+    assert verified_assignment(with_provider, state, provider_scores(1), 0.15, frozenset(),
+                               other_colour).reference_of(10) is None
 
 
 def test_an_object_hidden_in_its_old_place_keeps_its_id_from_a_moved_look_alike():
