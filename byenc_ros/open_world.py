@@ -446,7 +446,8 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
     object, the one whose cloud fits it better takes it. Last, an instance and a reference object both left
     without a match pair up when their clouds show the object from more sides, or the instance was glimpsed in a
-    few frames from one side, or their clouds fit in shape, colour and height whatever the votes say
+    few frames from one side, or their clouds fit in shape, colour and height whatever the votes say, or (with a
+    provider's scores `other`) the provider scores the object first for the instance and their clouds nearly fit
     (`left_over_matches`).
     A new instance in `hidden_in_reference` (byenc_ros.visibility.hidden_in_reference: where it stands, the
     reference trial saw something no mask claimed) is most likely the object the reference trial could not see:
