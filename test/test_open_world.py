@@ -88,6 +88,20 @@ L_SHAPE = np.vstack([box_surface(np.array([1.0, 2.0, 0.05]), np.array([0.10, 0.0
                      box_surface(np.array([1.08, 2.06, 0.05]), np.array([0.02, 0.05, 0.05]), 1500, (0.8, 0.2, 0.2))])
 
 
+def four_boxes() -> dict[int, np.ndarray]:
+    """Reference ids 2-5: boxes of four colours, in both trials (new ids 12-15), so that each trial has enough
+    clouds for the colour check."""
+    return {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
+            for r in (2, 3, 4, 5)}
+
+
+def with_box_votes(state: AssociationState) -> AssociationState:
+    """The state with every vote of the four boxes' new instances (12-15) for their own reference objects."""
+    for r in (2, 3, 4, 5):
+        state.add_votes(10 + r, [r] * 10)
+    return state
+
+
 @pytest.mark.parametrize("yaw_deg, translation", [(70.0, (0.6, -0.4, 0.0)), (-150.0, (-1.2, 0.3, 0.2)),
                                                   (0.0, (0.0, 0.0, 0.0))])
 def test_registration_recovers_a_known_rigid_motion_from_a_partial_view(yaw_deg: float, translation: tuple):
@@ -468,8 +482,7 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
     # the unmoved L shape seen from one side only, most of its few votes for a box elsewhere; four boxes around
     # it in both trials, so that each trial has enough clouds for the colour check
     seen = L_SHAPE[L_SHAPE[:, 1] < 2.04]
-    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
-             for r in (2, 3, 4, 5)}
+    boxes = four_boxes()
     new_boxes = {10 + r: box for r, box in boxes.items()}
     registrations = PairRegistrations({10: seen, **new_boxes}, {1: L_SHAPE, **boxes})
     motion = registrations.motion(10, 1)
@@ -491,8 +504,7 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
 def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id(monkeypatch: pytest.MonkeyPatch):
     # the reference trial saw the L shape from one side only; the new trial saw all of it, moved, and most of its
     # votes went to a box that its own instance takes; four boxes in both trials, for the colour check
-    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
-             for r in (2, 3, 4, 5)}
+    boxes = four_boxes()
     new_boxes = {10 + r: box for r, box in boxes.items()}
     whole = moved(L_SHAPE, yaw_motion(50.0, (0.5, -1.0, 0.0)))
     reference = {1: L_SHAPE[L_SHAPE[:, 1] < 2.03], **boxes}
@@ -504,9 +516,7 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id
     def votes(for_the_l: int) -> AssociationState:
         state = AssociationState([1, 2, 3, 4, 5])
         state.add_votes(10, [1] * for_the_l + [2] * (10 - for_the_l))
-        for r in (2, 3, 4, 5):
-            state.add_votes(10 + r, [r] * 10)
-        return state
+        return with_box_votes(state)
 
     bye = parse_method("bye")
     state = votes(3)
@@ -517,8 +527,7 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id
     # added red box keeps both trials' colour balance)
     twin_state = AssociationState([1, 2, 3, 4, 5, 6])
     twin_state.add_votes(10, [1] * 5 + [6] + [2] * 14)
-    for r in (2, 3, 4, 5):
-        twin_state.add_votes(10 + r, [r] * 10)
+    with_box_votes(twin_state)
     twin_state.add_votes(16, [3] * 10)
     twin = moved(L_SHAPE, yaw_motion(0.0, (0.0, 3.0, 0.0)))
     red_box = box_surface(np.array([0.0, -3.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.8, 0.2, 0.2))
@@ -540,8 +549,7 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id
 
 def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id():
     # the moved L shape seen in 3 frames from its front only: its cloud lies on the reference cloud, covering 0.68
-    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
-             for r in (2, 3, 4, 5)}
+    boxes = four_boxes()
     front = moved(L_SHAPE[L_SHAPE[:, 1] < 2.02], yaw_motion(50.0, (0.5, -1.0, 0.0)))
     registrations = PairRegistrations({10: front, **{10 + r: box for r, box in boxes.items()}}, {1: L_SHAPE, **boxes})
     motion = registrations.motion(10, 1)
@@ -551,9 +559,7 @@ def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id
         state = AssociationState([1, 2, 3, 4, 5])
         for _ in range(frames):
             state.add_votes(10, [1] * for_the_l + [2] * (10 - for_the_l))
-        for r in (2, 3, 4, 5):
-            state.add_votes(10 + r, [r] * 10)
-        return state
+        return with_box_votes(state)
 
     bye = parse_method("bye")
     state = votes(3, 10)
@@ -567,14 +573,12 @@ def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id
 def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_colour_and_height_fit():
     # a moved L shape, all of its votes for a box that the box's own instance takes; four boxes in both trials,
     # for the colour check
-    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
-             for r in (2, 3, 4, 5)}
+    boxes = four_boxes()
     new_boxes = {10 + r: box for r, box in boxes.items()}
     motion = yaw_motion(50.0, (0.5, -1.0, 0.0))
     state = AssociationState([1, 2, 3, 4, 5])
     state.add_votes(10, [2] * 10)
-    for r in (2, 3, 4, 5):
-        state.add_votes(10 + r, [r] * 10)
+    with_box_votes(state)
     bye, majority = parse_method("bye"), parse_method("bye-majority")
 
     def reference_of_10(new_cloud: np.ndarray, **kwargs) -> list[int | None]:
@@ -598,8 +602,7 @@ def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_
 def test_with_a_score_provider_an_object_whose_votes_went_elsewhere_takes_the_left_over_id_the_provider_chooses():
     # each trial saw another part of the moved L shape, so the clouds cover each other under the alike clause's bar;
     # all of its votes went to a box that the box's own instance takes; four boxes in both trials, for the colour check
-    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
-             for r in (2, 3, 4, 5)}
+    boxes = four_boxes()
     new_boxes = {10 + r: box for r, box in boxes.items()}
     seen = moved(L_SHAPE[L_SHAPE[:, 1] < 2.08], yaw_motion(50.0, (0.5, -1.0, 0.0)))
     reference = {1: L_SHAPE[L_SHAPE[:, 0] > 0.95], **boxes}
@@ -608,8 +611,7 @@ def test_with_a_score_provider_an_object_whose_votes_went_elsewhere_takes_the_le
     assert PROVIDER_MIN_OVERLAP <= motion.overlap < ALIKE_MIN_OVERLAP and not is_partial_view(motion)
     state = AssociationState([1, 2, 3, 4, 5])
     state.add_votes(10, [2] * 10)
-    for r in (2, 3, 4, 5):
-        state.add_votes(10 + r, [r] * 10)
+    with_box_votes(state)
 
     def provider_scores(first_choice_of_10: int) -> ScoreMatrix:
         scores = np.full((5, 5), 0.1)
