@@ -88,11 +88,12 @@ L_SHAPE = np.vstack([box_surface(np.array([1.0, 2.0, 0.05]), np.array([0.10, 0.0
                      box_surface(np.array([1.08, 2.06, 0.05]), np.array([0.02, 0.05, 0.05]), 1500, (0.8, 0.2, 0.2))])
 
 
-def four_boxes() -> dict[int, np.ndarray]:
-    """Reference ids 2-5: boxes of four colours, in both trials (new ids 12-15), so that each trial has enough
-    clouds for the colour check."""
-    return {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
-            for r in (2, 3, 4, 5)}
+def four_boxes() -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Boxes of four colours in both trials, so that each trial has enough clouds for the colour check: the
+    reference clouds (ids 2-5) and the same clouds as new instances (ids 12-15)."""
+    boxes = {r: box_surface(np.array([3.0 + r, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 2000, (0.1 * r, 0.5, 0.4))
+             for r in (2, 3, 4, 5)}
+    return boxes, {10 + r: box for r, box in boxes.items()}
 
 
 def with_box_votes(state: AssociationState) -> AssociationState:
@@ -482,8 +483,7 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
     # the unmoved L shape seen from one side only, most of its few votes for a box elsewhere; four boxes around
     # it in both trials, so that each trial has enough clouds for the colour check
     seen = L_SHAPE[L_SHAPE[:, 1] < 2.04]
-    boxes = four_boxes()
-    new_boxes = {10 + r: box for r, box in boxes.items()}
+    boxes, new_boxes = four_boxes()
     registrations = PairRegistrations({10: seen, **new_boxes}, {1: L_SHAPE, **boxes})
     motion = registrations.motion(10, 1)
     assert IN_PLACE_MIN_OVERLAP <= motion.overlap < DEFAULT_MIN_OVERLAP
@@ -504,8 +504,7 @@ def test_an_object_in_its_old_place_keeps_its_id_with_a_looser_fit_when_its_colo
 def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id(monkeypatch: pytest.MonkeyPatch):
     # the reference trial saw the L shape from one side only; the new trial saw all of it, moved, and most of its
     # votes went to a box that its own instance takes; four boxes in both trials, for the colour check
-    boxes = four_boxes()
-    new_boxes = {10 + r: box for r, box in boxes.items()}
+    boxes, new_boxes = four_boxes()
     whole = moved(L_SHAPE, yaw_motion(50.0, (0.5, -1.0, 0.0)))
     reference = {1: L_SHAPE[L_SHAPE[:, 1] < 2.03], **boxes}
     registrations = PairRegistrations({10: whole, **new_boxes}, reference)
@@ -549,9 +548,9 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id
 
 def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id():
     # the moved L shape seen in 3 frames from its front only: its cloud lies on the reference cloud, covering 0.68
-    boxes = four_boxes()
+    boxes, new_boxes = four_boxes()
     front = moved(L_SHAPE[L_SHAPE[:, 1] < 2.02], yaw_motion(50.0, (0.5, -1.0, 0.0)))
-    registrations = PairRegistrations({10: front, **{10 + r: box for r, box in boxes.items()}}, {1: L_SHAPE, **boxes})
+    registrations = PairRegistrations({10: front, **new_boxes}, {1: L_SHAPE, **boxes})
     motion = registrations.motion(10, 1)
     assert GLIMPSE_MIN_COVERAGE <= motion.reverse_fitness < MIN_PARTIAL_COVERAGE and not is_partial_view(motion)
 
@@ -573,8 +572,7 @@ def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id
 def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_colour_and_height_fit():
     # a moved L shape, all of its votes for a box that the box's own instance takes; four boxes in both trials,
     # for the colour check
-    boxes = four_boxes()
-    new_boxes = {10 + r: box for r, box in boxes.items()}
+    boxes, new_boxes = four_boxes()
     motion = yaw_motion(50.0, (0.5, -1.0, 0.0))
     state = AssociationState([1, 2, 3, 4, 5])
     state.add_votes(10, [2] * 10)
@@ -602,8 +600,7 @@ def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_
 def test_with_a_score_provider_an_object_whose_votes_went_elsewhere_takes_the_left_over_id_the_provider_chooses():
     # each trial saw another part of the moved L shape, so the clouds cover each other under the alike clause's bar;
     # all of its votes went to a box that the box's own instance takes; four boxes in both trials, for the colour check
-    boxes = four_boxes()
-    new_boxes = {10 + r: box for r, box in boxes.items()}
+    boxes, new_boxes = four_boxes()
     seen = moved(L_SHAPE[L_SHAPE[:, 1] < 2.08], yaw_motion(50.0, (0.5, -1.0, 0.0)))
     reference = {1: L_SHAPE[L_SHAPE[:, 0] > 0.95], **boxes}
     registrations = PairRegistrations({10: seen, **new_boxes}, reference)
