@@ -19,12 +19,15 @@ from byenc_ros.frames import Frame
 from byenc_ros.sim.scene import (
     PALETTE,
     RANDOM_URDF_COUNT,
+    ColourSource,
     DetailPart,
+    ObjectFactory,
     SceneObject,
     generate_scene,
     named_assets,
     place_mesh,
     random_urdf_asset,
+    read_mesh,
     world_vertices,
 )
 from byenc_ros.sim.simulator import (
@@ -384,6 +387,17 @@ def test_random_urdfs_only_below_500() -> None:
     assert indices and max(indices) < RANDOM_URDF_COUNT == 500
     with pytest.raises(ValueError):
         random_urdf_asset(500)
+
+
+def test_a_mesh_without_finite_vertices_is_never_drawn() -> None:
+    assert not np.isfinite(read_mesh(random_urdf_asset(168).mesh)[0]).all()  # pybullet_data's broken mesh
+    factory = ObjectFactory(np.random.default_rng(0), ColourSource(np.random.default_rng(1), palette=True))
+    drawn = []
+    with pytest.raises(IndexError):  # until every mesh is drawn
+        while True:
+            drawn.append(factory.next_asset().key)
+    random_urdfs = {key for key in drawn if key.startswith("random_urdf_")}
+    assert len(random_urdfs) == RANDOM_URDF_COUNT - 1 and "random_urdf_168" not in random_urdfs
 
 
 def test_cli_writes_trials_and_refuses_to_overwrite(tmp_path: Path,

@@ -522,7 +522,10 @@ class ObjectFactory:
             asset = usable[int(self.rng.integers(len(usable)))]
             self.named.remove(asset)
             return asset
-        return random_urdf_asset(self.random_left.pop())
+        while True:  # pybullet_data ships a mesh of NaN vertices (random_urdfs/168): never an object
+            asset = random_urdf_asset(self.random_left.pop())
+            if np.isfinite(read_mesh(asset.mesh)[0]).all():
+                return asset
 
     def make(self, asset: Asset, placement: MeshPlacement, colour: tuple[float, float, float],
              detail: DetailPart | None, tags: tuple[str, ...]) -> SceneObject:
