@@ -3,7 +3,8 @@
 
 One function, `describe_changes`, makes the report for `evaluate` and the association node alike:
 - new instances whose novelty score is above the calibrated threshold (byenc_ros.novelty) take no reference
-  id: status "added" (the assignment leaves them out, see methods.method_assignment); so do those whose cloud
+  id: status "added" (the assignment leaves them out, see methods.method_assignment; unless their clouds fit a
+  reference object left without a match, `left_over_matches`); so do those whose cloud
   does not fit the cloud of the reference object they were matched to, in shape or in colour
   (`verified_assignment`); those standing where the reference trial saw something no mask claimed
   (`hidden_in_reference`: most likely there all along, unseen) yield their ids to any other instance that wants
@@ -320,7 +321,7 @@ def in_place_matches(state: AssociationState, registrations: PairRegistrations,
 
 
 def left_over_matches(state: AssociationState, registrations: PairRegistrations, assignment: Assignment,
-                      novel: frozenset[int], hidden: frozenset[int],
+                      hidden_in_reference: frozenset[int], hidden: frozenset[int],
                       other: ScoreMatrix | None = None) -> dict[int, int]:
     """Pairs of a new instance and a reference object that `assignment` both left without a match, whose clouds
     fit as one object seen from other sides than the overlap bar allows for (the constants SEEN_MORE_* and
@@ -333,14 +334,18 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
     provider's scores `other`, the provider scores the object the highest of all for the instance and the clouds
     nearly fit in the same colours (PROVIDER_*; scene 8510: a thin occluded `scale` twin with none of its votes for
     itself, overlap 0.93, colours 1.00, heights 29 % apart). new id -> reference id, the larger vote share first,
-    then the larger overlap; novel new instances and hidden reference objects take no part."""
+    then the larger overlap. Novel instances take part: their embeddings are far from the bank, their clouds say
+    which object they are (scenes 8634, 8635, 8646, 8682, none used to design this: four objects with 6-40 % of
+    their votes for themselves, overlaps 0.88-0.96, colours 0.85-1.00, had been called added); instances in
+    hidden_in_reference
+    (`visibility.hidden_in_reference`) and hidden reference objects do not."""
     free = set(assignment.unmatched_reference_ids) - hidden
     provider_choice = {} if other is None else {
         int(new_id): int(other.reference_ids[np.argmax(row)])
         for new_id, row in zip(other.new_ids, other.scores, strict=True) if row.max() > 0}
     candidates = []
     for new_id in assignment.unmatched_new_ids:
-        if new_id in novel:
+        if new_id in hidden_in_reference:
             continue
         glimpsed = state.observations(new_id) <= GLIMPSE_MAX_FRAMES
         for reference_id in free:
@@ -444,11 +449,11 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
     likely still there (scenes 7609, 8212, 8213: a moved look-alike took the id of the object covered in the new
     trial, with 46-62 % of its votes).
     The Hungarian's A_BYE is `fit_weighted_shares`: of two instances with near-equal shares for one reference
-    object, the one whose cloud fits it better takes it. Last, an instance and a reference object both left
-    without a match pair up when their clouds show the object from more sides, or the instance was glimpsed in a
-    few frames from one side, or their clouds fit in shape, colour and height whatever the votes say, or (with a
-    provider's scores `other`) the provider scores the object first for the instance and their clouds nearly fit
-    (`left_over_matches`).
+    object, the one whose cloud fits it better takes it. Last, an instance (novel or not) and a reference object
+    both left without a match pair up when their clouds show the object from more sides, or the instance was
+    glimpsed in a few frames from one side, or their clouds fit in shape, colour and height whatever the votes say,
+    or (with a provider's scores `other`) the provider scores the object first for the instance and their clouds
+    nearly fit (`left_over_matches`).
     A new instance in `hidden_in_reference` (byenc_ros.visibility.hidden_in_reference: where it stands, the
     reference trial saw something no mask claimed) is most likely the object the reference trial could not see:
     it yields its reference ids to any other instance that scores them (`yielding`; scenes 8325, 8338: the
@@ -479,7 +484,7 @@ def verified_assignment(method: Method, state: AssociationState, other: ScoreMat
                                        unvoted | misfits | pinned, shares)
     assignment = _with_matches(assignment, in_place)
     return _with_matches(assignment, left_over_matches(state, registrations, assignment,
-                                                       novel | hidden_in_reference, hidden, other))
+                                                       hidden_in_reference, hidden, other))
 
 
 def describe_changes(

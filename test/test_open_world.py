@@ -535,9 +535,12 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id
     monkeypatch.setattr(open_world, "seen_from_more_sides", lambda motion, share, colour: False)
     assert verified_assignment(bye, twin_state, None, 1.0, frozenset(), with_twin).reference_of(10) == 6
     monkeypatch.undo()
-    # not with 1 vote in 10, nor when 10 is novel, nor when 1 is hidden in its old place
+    # so it does when 10 is novel (left out of the Hungarian, the clouds pair it), unless 10 stands where the
+    # reference trial saw something no mask claimed; not with 1 vote in 10, nor when 1 is hidden in its old place
+    assert verified_assignment(bye, state, None, 1.0, frozenset({10}), registrations).reference_of(10) == 1
+    assert verified_assignment(bye, state, None, 1.0, frozenset({10}), registrations,
+                               hidden_in_reference=frozenset({10})).reference_of(10) is None
     assert verified_assignment(bye, votes(1), None, 1.0, frozenset(), registrations).reference_of(10) is None
-    assert verified_assignment(bye, state, None, 1.0, frozenset({10}), registrations).reference_of(10) is None
     assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations,
                                hidden=frozenset({1})).reference_of(10) is None
     # nor is an object of that shape in another colour the L
@@ -579,13 +582,14 @@ def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_
     with_box_votes(state)
     bye, majority = parse_method("bye"), parse_method("bye-majority")
 
-    def reference_of_10(new_cloud: np.ndarray, **kwargs) -> list[int | None]:
+    def reference_of_10(new_cloud: np.ndarray, novel: frozenset[int] = frozenset(), **kwargs) -> list[int | None]:
         registrations = PairRegistrations({10: new_cloud, **new_boxes}, {1: L_SHAPE, **boxes})
-        return [verified_assignment(method, state, None, 1.0, frozenset(), registrations, **kwargs).reference_of(10)
+        return [verified_assignment(method, state, None, 1.0, novel, registrations, **kwargs).reference_of(10)
                 for method in (bye, majority)]
 
     whole = moved(L_SHAPE[::2], motion)
     assert reference_of_10(whole) == [1, 1]
+    assert reference_of_10(whole, novel=frozenset({10})) == [1, 1]  # its embeddings far from the bank, its cloud 1's
     # not when 1 is hidden in its old place, nor a twin 18 % taller, nor an object of that shape in another colour
     assert reference_of_10(whole, hidden=frozenset({1})) == [None, None]
     taller = moved(np.hstack([L_SHAPE[::2, :3] * [1.0, 1.0, 1.18], L_SHAPE[::2, 3:]]), motion)
@@ -595,6 +599,8 @@ def test_an_object_whose_votes_went_elsewhere_takes_its_left_over_id_when_shape_
     assert reference_of_10(taller) == [None, None]
     repainted = np.hstack([whole[:, :3], np.tile((0.2, 0.3, 0.9), (len(whole), 1))])
     assert reference_of_10(repainted) == [None, None]
+    assert reference_of_10(taller, novel=frozenset({10})) == reference_of_10(repainted, novel=frozenset({10})) == [
+        None, None]
 
 
 def test_with_a_score_provider_an_object_whose_votes_went_elsewhere_takes_the_left_over_id_the_provider_chooses():
