@@ -4,11 +4,10 @@
 One function, `describe_changes`, makes the report for `evaluate` and the association node alike:
 - new instances whose novelty score is above the calibrated threshold (byenc_ros.novelty) take no reference
   id: status "added" (the assignment leaves them out, see methods.method_assignment; unless their clouds fit a
-  reference object left without a match, `left_over_matches`); so do those whose cloud
-  does not fit the cloud of the reference object they were matched to, in shape or in colour
-  (`verified_assignment`); those standing where the reference trial saw something no mask claimed
-  (`hidden_in_reference`: most likely there all along, unseen) yield their ids to any other instance that wants
-  them;
+  reference object left without a match, `left_over_matches`); so do those whose cloud does not fit the cloud of
+  the reference object they were matched to, in shape or in colour (`verified_assignment`); those standing where
+  the reference trial saw something no mask claimed (`hidden_in_reference`: most likely there all along, unseen)
+  yield their ids to any other instance that wants them;
 - a matched pair is registered (byenc_ros.registration): status "moved" when the motion carries the reference
   centroid farther than `moved_threshold_m`, else "unchanged";
 - an unmatched reference object is removed when the new trial looked at its old place and found it free, or
@@ -337,8 +336,7 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
     then the larger overlap. Novel instances take part: their embeddings are far from the bank, their clouds say
     which object they are (scenes 8634, 8635, 8646, 8682, none used to design this: four objects with 6-40 % of
     their votes for themselves, overlaps 0.88-0.96, colours 0.85-1.00, had been called added); instances in
-    hidden_in_reference
-    (`visibility.hidden_in_reference`) and hidden reference objects do not."""
+    hidden_in_reference (`visibility.hidden_in_reference`) and hidden reference objects do not."""
     free = set(assignment.unmatched_reference_ids) - hidden
     provider_choice = {} if other is None else {
         int(new_id): int(other.reference_ids[np.argmax(row)])
