@@ -42,6 +42,20 @@ DEFAULT_MIN_OVERLAP = 0.88
 PARTIAL_VIEW_FITNESS = 0.97
 MIN_PARTIAL_COVERAGE = 0.75
 PARTIAL_VIEW_MIN_SHARE = 0.5
+# and so is one that lies on the reference cloud less closely (fitness >= VOTED_VIEW_FITNESS), however little of it
+# it covers, when VOTED_VIEW_MIN_SHARE of its votes say so, its colours agree at least VOTED_VIEW_MIN_COLOUR and its
+# height (`cloud_height`) is the reference one's within VOTED_VIEW_MAX_HEIGHT_CHANGE (`voted_partial_view`); its
+# share is then weighted by that fitness, not by the overlap and the size gain (`fit_weighted_shares`). 45 cached
+# scenes 8734-8814: of the misfits with >= 90 % of their votes for one object, four true pairs, occluded, coverage
+# 0.59-0.86, colours 0.97-0.99, heights 1-6 % apart (one had kept its id by another clause); the others, added
+# objects voting for a look-alike, were >= 13 % apart in height, or had colours <= 0.87 or fitness <= 0.84, but one
+# (an added look-alike, colours 0.93, heights 1 % apart, which kept no id). On those scenes `bye-majority` 697 -> 700,
+# `bye` 704 -> 707, `bye+appearance` 705 -> 708 of 725 objects, no scene losing one; fresh 8823-8848 (26 scenes, 425
+# objects): each method +1 (8829), no scene losing one
+VOTED_VIEW_FITNESS = 0.9
+VOTED_VIEW_MIN_SHARE = 0.9
+VOTED_VIEW_MIN_COLOUR = 0.9
+VOTED_VIEW_MAX_HEIGHT_CHANGE = 0.1
 # nor is a match whose colours agree less than this (`PairRegistrations.colour_agreement`; dev scenes 7401-7408 and
 # 7501-7503: true pairs 0.88-1.00, an added object of another colour matched to a removed one 0.18)
 DEFAULT_MIN_COLOUR = 0.5
@@ -225,17 +239,27 @@ class PairRegistrations:
             self._heights[key] = cloud_height((self.new_clouds if new else self.reference_clouds)[cloud_id])
         return self._heights[key]
 
+    def is_voted_partial_view(self, new_id: int, reference_id: int, share: float,
+                              min_overlap: float = DEFAULT_MIN_OVERLAP) -> bool:
+        """Whether the registered pair's clouds cover each other less than min_overlap, the new one lying on the
+        reference one in its colours and height, with `share` of its votes for it (`voted_partial_view`)."""
+        motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
+        return (motion is not None and colour is not None and motion.overlap < min_overlap
+                and voted_partial_view(motion, share, colour, self.height_change(new_id, reference_id)))
+
     def misfit(self, new_id: int, reference_id: int, state: AssociationState,
                min_overlap: float = DEFAULT_MIN_OVERLAP, min_colour: float = DEFAULT_MIN_COLOUR) -> bool:
         """Whether the pair's clouds show another object: their colours agree less than min_colour, or they cover
         each other less than min_overlap (another shape or size), the new cloud is no partial view of the
-        reference one backed by PARTIAL_VIEW_MIN_SHARE of new_id's votes in `state` (`is_partial_view`) and
-        the new trial did not see more of it (`seen_from_more_sides`). False when a cloud is missing or small."""
+        reference one backed by PARTIAL_VIEW_MIN_SHARE of new_id's votes in `state` (`is_partial_view`) or by
+        nearly all of them in its colours and height (`voted_partial_view`), and the new trial did not see more of
+        it (`seen_from_more_sides`). False when a cloud is missing or small."""
         motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
         share = state.vote_share(new_id, reference_id)
         misshapen = (motion is not None and motion.overlap < min_overlap
                      and not (is_partial_view(motion) and share >= PARTIAL_VIEW_MIN_SHARE)
-                     and not (colour is not None and seen_from_more_sides(motion, share, colour)))
+                     and not (colour is not None and seen_from_more_sides(motion, share, colour))
+                     and not self.is_voted_partial_view(new_id, reference_id, share, min_overlap))
         return misshapen or (colour is not None and colour < min_colour)
 
 
@@ -258,6 +282,14 @@ def is_partial_view(motion: RigidMotion, min_coverage: float = MIN_PARTIAL_COVER
     """Whether the registered new cloud lies on the reference cloud (fitness >= PARTIAL_VIEW_FITNESS) and covers
     at least min_coverage of it (reverse fitness): the same object seen from fewer sides."""
     return motion.fitness >= PARTIAL_VIEW_FITNESS and motion.reverse_fitness >= min_coverage
+
+
+def voted_partial_view(motion: RigidMotion, share: float, colour: float, height_change: float) -> bool:
+    """Whether the new cloud lies on the reference cloud (VOTED_VIEW_FITNESS), in its colours and height
+    (VOTED_VIEW_MIN_COLOUR, VOTED_VIEW_MAX_HEIGHT_CHANGE), backed by nearly all the votes (VOTED_VIEW_MIN_SHARE):
+    the object seen from fewer sides, however little of it the view covers."""
+    return (share >= VOTED_VIEW_MIN_SHARE and motion.fitness >= VOTED_VIEW_FITNESS
+            and colour >= VOTED_VIEW_MIN_COLOUR and height_change <= VOTED_VIEW_MAX_HEIGHT_CHANGE)
 
 
 def one_to_one(candidates: list[tuple[float | tuple[float, ...], int, int]]) -> dict[int, int]:
@@ -368,9 +400,11 @@ def left_over_matches(state: AssociationState, registrations: PairRegistrations,
     return one_to_one(candidates)
 
 
-def fit_quality(motion: RigidMotion) -> float:
-    """How well a registered pair's clouds fit, in (0, 1]: their overlap times 1 - inlier rmse / MAX_DISTANCE_M."""
-    return max(motion.overlap * (1.0 - motion.rmse / MAX_DISTANCE_M), MIN_FIT_QUALITY)
+def fit_quality(motion: RigidMotion, partial: bool = False) -> float:
+    """How well a registered pair's clouds fit, in (0, 1]: their overlap (partial: the fitness, the share of the new
+    cloud on the reference one) times 1 - inlier rmse / MAX_DISTANCE_M."""
+    cover = motion.fitness if partial else motion.overlap
+    return max(cover * (1.0 - motion.rmse / MAX_DISTANCE_M), MIN_FIT_QUALITY)
 
 
 def height_fit(height_change: float) -> float:
@@ -392,18 +426,21 @@ def fit_weighted_shares(state: AssociationState, registrations: PairRegistration
     against the moved lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53
     vs 0.70 cm); with the weights it keeps its id. So are `scale` twins, by their heights and by the size their
     clouds fit best at: fresh scene 8389, a twin the reference trial never saw, 17 % taller, took its twin's id
-    with 81 % of its votes against the twin's 51 %."""
+    with 81 % of its votes against the twin's 51 %. A `voted_partial_view` (a view of fewer sides, nearly all its votes
+    for the object) is weighted by how much of the view lies on the reference cloud (`fit_quality`'s partial),
+    without the size gain: the overlap and the size of a partial view measure how little of the object it shows."""
     shares = state.probabilities()
     weighted = shares.scores.copy()
     for row, new_id in enumerate(shares.new_ids.tolist()):
         for col in np.flatnonzero(weighted[row] >= min_share):
             reference_id = int(shares.reference_ids[col])
             motion = registrations.motion(new_id, reference_id)
-            if motion is not None:
-                weighted[row, col] *= (fit_quality(motion) ** FIT_WEIGHT_EXPONENT
-                                       * height_fit(registrations.height_change(new_id, reference_id,
-                                                                                FIT_MIN_HEIGHT_M))
-                                       * size_fit(registrations.size_gain(new_id, reference_id)))
+            if motion is None:
+                continue
+            partial = registrations.is_voted_partial_view(new_id, reference_id, float(weighted[row, col]))
+            weighted[row, col] *= (fit_quality(motion, partial) ** FIT_WEIGHT_EXPONENT
+                                   * height_fit(registrations.height_change(new_id, reference_id, FIT_MIN_HEIGHT_M))
+                                   * (1.0 if partial else size_fit(registrations.size_gain(new_id, reference_id))))
     return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
 
 

@@ -34,6 +34,8 @@ from byenc_ros.open_world import (
     PROVIDER_MIN_OVERLAP,
     SEEN_MORE_COVERAGE,
     SEEN_MORE_FITNESS,
+    VOTED_VIEW_MAX_HEIGHT_CHANGE,
+    VOTED_VIEW_MIN_SHARE,
     ChangeReport,
     ObjectChange,
     PairRegistrations,
@@ -436,6 +438,37 @@ def test_a_partial_view_below_the_overlap_bar_keeps_its_id_when_most_of_its_vote
         assert motion.overlap < DEFAULT_MIN_OVERLAP and not is_partial_view(motion)
 
 
+def test_a_view_of_one_side_keeps_its_id_when_nearly_all_its_votes_colours_and_height_say_so():
+    # the moved L shape, half hidden: the new trial saw its front face only (39 % of the reference cloud), no
+    # partial view for the coverage bar; four boxes in both trials, for the colour check
+    boxes, new_boxes = four_boxes()
+    front = moved(L_SHAPE[L_SHAPE[:, 1] < 1.98], yaw_motion(50.0, (0.5, -1.0, 0.0)))
+    registrations = PairRegistrations({10: front, **new_boxes}, {1: L_SHAPE, **boxes})
+    motion = registrations.motion(10, 1)
+    assert motion.reverse_fitness < MIN_PARTIAL_COVERAGE and not is_partial_view(motion)
+    assert registrations.height_change(10, 1) <= VOTED_VIEW_MAX_HEIGHT_CHANGE
+
+    def votes(for_the_l: int) -> AssociationState:
+        state = AssociationState([1, 2, 3, 4, 5])
+        for _ in range(GLIMPSE_MAX_FRAMES + 1):  # not a glimpse
+            state.add_votes(10, [1] * for_the_l + [2] * (10 - for_the_l))
+        return with_box_votes(state)
+
+    bye = parse_method("bye")
+    backed, weak = votes(10), votes(8)
+    assert not registrations.misfit(10, 1, backed) and registrations.misfit(10, 1, weak)
+    assert VOTED_VIEW_MIN_SHARE > weak.vote_share(10, 1)
+    # its share is weighted by how much of the view lies on the reference cloud, not by how much of it it covers
+    assert fit_weighted_shares(backed, registrations).scores[0, 0] >= 0.5
+    for method in (bye, parse_method("bye-majority")):
+        assert verified_assignment(method, backed, None, 1.0, frozenset(), registrations).reference_of(10) == 1
+        assert verified_assignment(method, weak, None, 1.0, frozenset(), registrations).reference_of(10) is None
+    # the lower half of the front (a look-alike 41 % shorter) is another object, however many votes it has
+    low = PairRegistrations({10: front[front[:, 2] < 0.06], **new_boxes}, {1: L_SHAPE, **boxes})
+    assert low.height_change(10, 1) > VOTED_VIEW_MAX_HEIGHT_CHANGE and low.misfit(10, 1, backed)
+    assert verified_assignment(bye, backed, None, 1.0, frozenset(), low).reference_of(10) is None
+
+
 def test_a_novelty_flagged_instance_whose_cloud_fits_the_object_of_most_of_its_votes_is_that_object():
     cube = box_surface(np.array([4.0, 0.0, 0.05]), np.array([0.05, 0.05, 0.05]), 3000, (0.5, 0.5, 0.5))
     plate = box_surface(np.array([-2.0, 1.0, 0.01]), np.array([0.15, 0.15, 0.01]), 3000, (0.8, 0.2, 0.2))
@@ -549,8 +582,10 @@ def test_an_object_seen_from_more_sides_than_in_the_reference_trial_keeps_its_id
     assert verified_assignment(bye, state, None, 1.0, frozenset(), other).reference_of(10) is None
 
 
-def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id():
-    # the moved L shape seen in 3 frames from its front only: its cloud lies on the reference cloud, covering 0.68
+def test_an_object_glimpsed_in_a_few_frames_from_one_side_takes_its_left_over_id(monkeypatch: pytest.MonkeyPatch):
+    # the moved L shape seen in 3 frames from its front only: its cloud lies on the reference cloud, covering 0.68;
+    # the clause for views in the reference cloud's colours and height, which would also keep its id, left out
+    monkeypatch.setattr(open_world, "voted_partial_view", lambda motion, share, colour, height_change: False)
     boxes, new_boxes = four_boxes()
     front = moved(L_SHAPE[L_SHAPE[:, 1] < 2.02], yaw_motion(50.0, (0.5, -1.0, 0.0)))
     registrations = PairRegistrations({10: front, **new_boxes}, {1: L_SHAPE, **boxes})
