@@ -239,12 +239,11 @@ class PairRegistrations:
             self._heights[key] = cloud_height((self.new_clouds if new else self.reference_clouds)[cloud_id])
         return self._heights[key]
 
-    def is_voted_partial_view(self, new_id: int, reference_id: int, share: float,
-                              min_overlap: float = DEFAULT_MIN_OVERLAP) -> bool:
-        """Whether the registered pair's clouds cover each other less than min_overlap, the new one lying on the
+    def is_voted_partial_view(self, new_id: int, reference_id: int, share: float) -> bool:
+        """Whether the registered pair's clouds cover each other less than the overlap bar, the new one lying on the
         reference one in its colours and height, with `share` of its votes for it (`voted_partial_view`)."""
         motion, colour = self.motion(new_id, reference_id), self.colour_agreement(new_id, reference_id)
-        return (motion is not None and colour is not None and motion.overlap < min_overlap
+        return (motion is not None and colour is not None and motion.overlap < DEFAULT_MIN_OVERLAP
                 and voted_partial_view(motion, share, colour, self.height_change(new_id, reference_id)))
 
     def misfit(self, new_id: int, reference_id: int, state: AssociationState,
@@ -259,7 +258,8 @@ class PairRegistrations:
         misshapen = (motion is not None and motion.overlap < min_overlap
                      and not (is_partial_view(motion) and share >= PARTIAL_VIEW_MIN_SHARE)
                      and not (colour is not None and seen_from_more_sides(motion, share, colour))
-                     and not self.is_voted_partial_view(new_id, reference_id, share, min_overlap))
+                     and not (colour is not None and voted_partial_view(motion, share, colour,
+                                                                        self.height_change(new_id, reference_id))))
         return misshapen or (colour is not None and colour < min_colour)
 
 
