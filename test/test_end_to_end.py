@@ -344,13 +344,14 @@ def test_a_replay_faster_than_the_nodes_counts_every_frame_it_did_not_vote_on(
 
 def test_an_encoder_killed_mid_trial_comes_back_and_the_frames_it_missed_are_reported_dropped(
         colcon_install: Path, model: Path, scene: Path, tmp_path: Path):
-    # at half speed (10 s): the restarted encoder (torch, the model: 3-5 s) is back before the trial ends; the
-    # association waits 20 s for votes, more than the outage (over 5 s once under CI load, and a final message
-    # then ended the trial at the kill)
+    # at a third of the speed (15 s): the restarted encoder (torch, the model: 3-5 s alone, more under the whole
+    # suite's load: at half speed it once voted on none of the 8 s of frames left after the kill) is back before
+    # the trial ends; the association waits 20 s for votes, more than the outage (over 5 s once under CI load, and
+    # a final message then ended the trial at the kill)
     setup = Setup("encoder-restarted", ("mapper", "encoder", "association"), (*TUNED, "idle_timeout_s:=20.0"),
-                  offset=89, rate=0.5)
+                  offset=89, rate=1 / 3)
     live = run_live(colcon_install, model, scene, tmp_path, setup, kill_and_restart("encoder", 10, setup.offset))
     final = live.records[-1]["payload"]
     assert final["final"] and final["frames_dropped"] > 0, live.logs  # the encoder holds no state: frames lost
     assert final["frames"] + final["frames_dropped"] == 50, live.logs
-    assert final["frames"] > 10  # and it voted again once it was back
+    assert final["frames"] > 10, live.logs  # and it voted again once it was back
