@@ -465,15 +465,14 @@ def fit_weighted_shares(state: AssociationState, registrations: PairRegistration
     `fit_quality` to the power FIT_WEIGHT_EXPONENT and `top_fit` (pairs that cannot be registered, or with smaller
     shares, as they are). Two new instances that vote for one reference object with near-equal shares are told apart by
     which cloud fits it: fresh scene 5501, an added look-alike of a lego took the lego's id with 0.96 of its votes
-    against the moved lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53
-    vs 0.70 cm); with the weights it keeps its id. So are `scale` twins, by their heights and by the size their
-    clouds fit best at: fresh scene 8389, a twin the reference trial never saw, 17 % taller, took its twin's id
-    with 81 % of its votes against the twin's 51 %. A `voted_partial_view` (a view of fewer sides, nearly all its votes
-    for the object) is weighted by how much of the view lies on the reference cloud (`fit_quality`'s partial),
-    without the size gain: the overlap and the size of a partial view measure how little of the object it shows.
-    `part` twins, whose fits, heights and sizes are alike, are told apart by their tops (`top_fit`: a 5 cm post
-    stands 2 cm above a 3 cm cube; dev scene 8858, two twins with 54 % and 57 % of their votes for the same one of
-    them had been swapped)."""
+    against the moved lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs
+    0.70 cm); with the weights it keeps its id. So are `scale` twins, by their heights and by the size their clouds fit
+    best at: fresh scene 8389, a twin the reference trial never saw, 17 % taller, took its twin's id with 81 % of its
+    votes against the twin's 51 %. A `voted_partial_view` (a view of fewer sides, nearly all its votes for the object)
+    is weighted by how much of the view lies on the reference cloud (`fit_quality`'s partial), without the size gain:
+    the overlap and the size of a partial view measure how little of the object it shows. `part` twins, whose fits,
+    heights and sizes are alike, are told apart by their tops (`top_fit`: a 5 cm post stands 2 cm above a 3 cm cube; dev
+    scene 8858, two twins with 54 % and 57 % of their votes for the same one of them had been swapped)."""
     shares = state.probabilities()
     weighted = shares.scores.copy()
     for row, new_id in enumerate(shares.new_ids.tolist()):
@@ -488,8 +487,9 @@ def fit_weighted_shares(state: AssociationState, registrations: PairRegistration
                                    * height_fit(registrations.height_change(new_id, reference_id, FIT_MIN_HEIGHT_M))
                                    * (1.0 if partial else size_fit(registrations.size_gain(new_id, reference_id))))
             tops[col] = registrations.top_change(new_id, reference_id)
+        best_top = min(tops.values(), default=0.0)
         for col, top in tops.items():
-            weighted[row, col] *= top_fit(top - min(tops.values()))
+            weighted[row, col] *= top_fit(top - best_top)
     return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
 
 
