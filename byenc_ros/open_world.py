@@ -21,7 +21,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from byenc_ros.association import Assignment, AssociationState, ScoreMatrix
 from byenc_ros.methods import MIN_CLOUD_POINTS, Method, method_assignment, usable_clouds
@@ -137,18 +136,6 @@ FIT_MIN_HEIGHT_M = 0.05
 # median 0.11, >= 0.05 for 76 %; `bye` 514 -> 518 of 524, `bye+appearance` 516 -> 519, no scene losing an object.
 # Fresh 8467-8486 (20 scenes, 327 objects): `bye` and `bye+appearance` 318 -> 319, a `scale` twin on 8482
 FIT_SIZE_GAIN_SCALE = 0.05
-# and times exp(-((t - t_best) / FIT_TOP_SCALE_M)^2), t the pair's `top_change` (how far apart the clouds' tops stand
-# above their bases) and t_best the smallest t among the instance's weighted pairs: of `part` twins (one mesh and
-# colour, a small part of another shape on top) the one whose top stands as high takes the id. A cloud's top is its
-# highest point with at least TOP_MIN_POINTS points (itself included) within TOP_RADIUS_M (a stray point of depth
-# noise has fewer; a 2 x 2 cm post has more), `cloud_top`; the 98th percentile of `cloud_height` leaves a small part
-# out. 16 dev scenes 8849-8864: of 36 `part` twins with two or more look-alike candidates (colours >= 0.9, overlap
-# >= 0.85, >= 5 % of the votes), the smallest t picked the right one for 33, the largest share for 30; `bye` 270 -> 275,
-# `bye+appearance` 270 -> 274 of 279, no scene losing one (a scale of 0.5 cm: 274 / 273, 2 cm: 272 / 272). Fresh
-# 8865-8884 (20 scenes, 309 objects): `bye` 300 -> 303, `bye+appearance` 303 -> 305, no scene losing one
-FIT_TOP_SCALE_M = 0.01
-TOP_RADIUS_M = 0.015
-TOP_MIN_POINTS = 4
 
 
 @dataclass(frozen=True)
@@ -208,7 +195,6 @@ class PairRegistrations:
         self._colours: tuple[dict[int, np.ndarray], dict[int, np.ndarray]] | None = None
         self._heights: dict[tuple[bool, int], float] = {}
         self._size_gains: dict[tuple[int, int], float] = {}
-        self._tops: dict[tuple[bool, int], float] = {}
 
     def motion(self, new_id: int, reference_id: int) -> RigidMotion | None:
         key = (int(new_id), int(reference_id))
@@ -245,17 +231,6 @@ class PairRegistrations:
             self._size_gains[key] = size_gain(self.reference_clouds[reference_id], self.new_clouds[new_id],
                                               self.motion(new_id, reference_id))
         return self._size_gains[key]
-
-    def top_change(self, new_id: int, reference_id: int) -> float:
-        """|new top - reference top| of the pair's clouds (`cloud_top`) [m]."""
-        return abs(self._top(True, new_id) - self._top(False, reference_id))
-
-    def _top(self, new: bool, cloud_id: int) -> float:
-        """`cloud_top` of a new (or reference) cloud, computed once."""
-        key = (new, int(cloud_id))
-        if key not in self._tops:
-            self._tops[key] = cloud_top((self.new_clouds if new else self.reference_clouds)[cloud_id])
-        return self._tops[key]
 
     def _height(self, new: bool, cloud_id: int) -> float:
         """`cloud_height` of a new (or reference) cloud, computed once."""
@@ -301,17 +276,6 @@ def cloud_height(cloud: np.ndarray) -> float:
     point of depth noise)."""
     low, high = np.percentile(cloud[:, 2], [2.0, 98.0])
     return float(high - low)
-
-
-def cloud_top(cloud: np.ndarray) -> float:
-    """Height of a world-frame cloud's top above its base [m]: its highest point with at least TOP_MIN_POINTS points
-    (itself included) within TOP_RADIUS_M, above its 2nd percentile of z (the highest point of all when fewer than
-    TOP_MIN_POINTS points are that dense)."""
-    xyz = np.asarray(cloud[:, :3], np.float64)
-    counts = cKDTree(xyz).query_ball_point(xyz, TOP_RADIUS_M, return_length=True)
-    dense = xyz[counts >= TOP_MIN_POINTS, 2]
-    top = dense.max() if len(dense) >= TOP_MIN_POINTS else xyz[:, 2].max()
-    return float(top - np.percentile(xyz[:, 2], 2.0))
 
 
 def is_partial_view(motion: RigidMotion, min_coverage: float = MIN_PARTIAL_COVERAGE) -> bool:
@@ -453,30 +417,21 @@ def size_fit(gain: float) -> float:
     return math.exp(-((gain / FIT_SIZE_GAIN_SCALE) ** 2))
 
 
-def top_fit(excess: float) -> float:
-    """How well a registered pair's tops agree beside the instance's best pair, in (0, 1]: exp(-(excess /
-    FIT_TOP_SCALE_M)^2), excess the pair's `top_change` less the smallest of the instance's pairs."""
-    return math.exp(-((excess / FIT_TOP_SCALE_M) ** 2))
-
-
 def fit_weighted_shares(state: AssociationState, registrations: PairRegistrations,
                         min_share: float = MIN_FIT_SHARE) -> ScoreMatrix:
-    """A_BYE with every vote share of at least min_share multiplied by its pair's `height_fit`, `size_fit`,
-    `fit_quality` to the power FIT_WEIGHT_EXPONENT and `top_fit` (pairs that cannot be registered, or with smaller
-    shares, as they are). Two new instances that vote for one reference object with near-equal shares are told apart by
+    """A_BYE with every vote share of at least min_share multiplied by its pair's `height_fit`, `size_fit` and
+    `fit_quality` to the power FIT_WEIGHT_EXPONENT (pairs that cannot be registered, or with smaller shares, as
+    they are). Two new instances that vote for one reference object with near-equal shares are told apart by
     which cloud fits it: fresh scene 5501, an added look-alike of a lego took the lego's id with 0.96 of its votes
-    against the moved lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53 vs
-    0.70 cm); with the weights it keeps its id. So are `scale` twins, by their heights and by the size their clouds fit
-    best at: fresh scene 8389, a twin the reference trial never saw, 17 % taller, took its twin's id with 81 % of its
-    votes against the twin's 51 %. A `voted_partial_view` (a view of fewer sides, nearly all its votes for the object)
-    is weighted by how much of the view lies on the reference cloud (`fit_quality`'s partial), without the size gain:
-    the overlap and the size of a partial view measure how little of the object it shows. `part` twins, whose fits,
-    heights and sizes are alike, are told apart by their tops (`top_fit`: a 5 cm post stands 2 cm above a 3 cm cube; dev
-    scene 8858, two twins with 54 % and 57 % of their votes for the same one of them had been swapped)."""
+    against the moved lego's 0.91, while the lego fits its reference cloud better (overlap 0.98 vs 0.95, rmse 0.53
+    vs 0.70 cm); with the weights it keeps its id. So are `scale` twins, by their heights and by the size their
+    clouds fit best at: fresh scene 8389, a twin the reference trial never saw, 17 % taller, took its twin's id
+    with 81 % of its votes against the twin's 51 %. A `voted_partial_view` (a view of fewer sides, nearly all its votes
+    for the object) is weighted by how much of the view lies on the reference cloud (`fit_quality`'s partial),
+    without the size gain: the overlap and the size of a partial view measure how little of the object it shows."""
     shares = state.probabilities()
     weighted = shares.scores.copy()
     for row, new_id in enumerate(shares.new_ids.tolist()):
-        tops: dict[int, float] = {}
         for col in np.flatnonzero(weighted[row] >= min_share):
             reference_id = int(shares.reference_ids[col])
             motion = registrations.motion(new_id, reference_id)
@@ -486,10 +441,6 @@ def fit_weighted_shares(state: AssociationState, registrations: PairRegistration
             weighted[row, col] *= (fit_quality(motion, partial) ** FIT_WEIGHT_EXPONENT
                                    * height_fit(registrations.height_change(new_id, reference_id, FIT_MIN_HEIGHT_M))
                                    * (1.0 if partial else size_fit(registrations.size_gain(new_id, reference_id))))
-            tops[col] = registrations.top_change(new_id, reference_id)
-        best_top = min(tops.values(), default=0.0)
-        for col, top in tops.items():
-            weighted[row, col] *= top_fit(top - best_top)
     return ScoreMatrix(shares.new_ids, shares.reference_ids, weighted)
 
 

@@ -39,7 +39,6 @@ from byenc_ros.open_world import (
     ChangeReport,
     ObjectChange,
     PairRegistrations,
-    cloud_top,
     describe_changes,
     fit_quality,
     fit_weighted_shares,
@@ -49,7 +48,6 @@ from byenc_ros.open_world import (
     is_partial_view,
     novel_ids,
     size_fit,
-    top_fit,
     verified_assignment,
 )
 from byenc_ros.registration import register, size_gain
@@ -840,34 +838,6 @@ def test_of_two_twins_that_differ_only_in_size_the_one_fitting_at_the_reference_
     assert method_assignment(bye, state, None, shares=weighted).reference_of(10) == 1
     monkeypatch.setattr(open_world, "size_fit", lambda gain: 1.0)
     assert method_assignment(bye, state, None, shares=fit_weighted_shares(state, registrations)).reference_of(11) == 1
-
-
-def test_of_two_part_twins_the_one_whose_top_stands_as_high_takes_the_id_when_the_shares_swap_them(
-        monkeypatch: pytest.MonkeyPatch):
-    # one product (the L shape) with a part of another colour on top: 1 carries a 2 x 2 x 5 cm post, 2 a 3 cm cube
-    post = box_surface(np.array([1.02, 2.0, 0.125]), np.array([0.01, 0.01, 0.025]), 200, (0.2, 0.3, 0.7))
-    cube = box_surface(np.array([1.02, 2.0, 0.115]), np.array([0.015, 0.015, 0.015]), 200, (0.2, 0.3, 0.7))
-    with_post, with_cube = np.vstack([L_SHAPE, post]), np.vstack([L_SHAPE, cube])
-    stray = np.array([[1.0, 2.0, 0.3, 0.5, 0.5, 0.5]])  # one point of depth noise far above
-    assert cloud_top(np.vstack([with_post, stray])) == pytest.approx(0.15, abs=0.003)
-    assert cloud_top(with_cube) == pytest.approx(0.13, abs=0.003)
-    state = AssociationState([1, 2])
-    state.add_votes(10, [1] * 5 + [2] * 5)  # 10 is the post twin, moved: its votes split evenly
-    state.add_votes(11, [1] * 6 + [2] * 4)  # 11 is the cube twin, moved: more of its votes for the post twin
-    new = {10: moved(with_post, yaw_motion(40.0, (1.0, -1.0, 0.0))),
-           11: moved(with_cube, yaw_motion(-60.0, (-1.0, 1.0, 0.0)))}
-    registrations = PairRegistrations(new, {1: with_post, 2: moved(with_cube, yaw_motion(90.0, (-2.0, 0.0, 0.0)))})
-    assert min(registrations.motion(n, r).overlap for n in (10, 11) for r in (1, 2)) >= DEFAULT_MIN_OVERLAP
-    assert registrations.top_change(10, 2) == pytest.approx(0.02, abs=0.004) and registrations.top_change(10, 1) < 0.004
-    weighted = fit_weighted_shares(state, registrations)
-    assert weighted.scores[0, 1] == pytest.approx(
-        0.5 * fit_quality(registrations.motion(10, 2)) ** FIT_WEIGHT_EXPONENT
-        * height_fit(registrations.height_change(10, 2, FIT_MIN_HEIGHT_M)) * size_fit(registrations.size_gain(10, 2))
-        * top_fit(registrations.top_change(10, 2) - registrations.top_change(10, 1)))
-    bye = parse_method("bye")
-    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).matches == {10: 1, 11: 2}
-    monkeypatch.setattr(open_world, "top_fit", lambda excess: 1.0)  # the fits alone swap them, as the shares do
-    assert verified_assignment(bye, state, None, 1.0, frozenset(), registrations).matches == {10: 2, 11: 1}
 
 
 def test_an_excluded_pair_never_matches_and_its_row_needs_a_positive_score():
