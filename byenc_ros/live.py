@@ -67,13 +67,49 @@ class FrameCounts:
         return self.seen + self.missing
 
 
+MAX_PERIOD_DIVISOR = 4  # the shortest step between the stamps seen may span this many frame periods
+PERIOD_TOLERANCE = 0.25  # of a period: how far a step may lie from a whole number of periods (stamp jitter)
+DIVISOR_COST = 0.05  # per divisor above 1: the share of the steps a shorter period must fit beyond a longer one
+MAX_MISFIT_SHARE = 0.25  # more steps than this off every period tried: an irregular stream
+SINGLE_STEP_RATIO = 1.5  # an irregular stream: steps below this many shortest steps are single periods
+PERIOD_WINDOW = 2000  # latest steps the ledger finds the period from (its fit is a Python loop per step)
+
+
+def fitted_period(ordered_steps: np.ndarray, period: float) -> tuple[float, int]:
+    """A period refined from a first guess, step by step, shortest first, as the sum of the steps that lie
+    within PERIOD_TOLERANCE of a whole number of periods over those numbers; and how many steps did not."""
+    total, periods, misfits = 0.0, 0, 0
+    for step in ordered_steps:
+        multiple = max(int(round(step / period)), 1)
+        if abs(step / period - multiple) > PERIOD_TOLERANCE:
+            misfits += 1
+            continue
+        total, periods = total + step, periods + multiple
+        period = total / periods
+    return float(period), misfits
+
+
+def frame_period(steps: np.ndarray) -> float:
+    """The frame period of a stream from the steps between the stamps that arrived [same unit]. Candidates are
+    the shortest step divided by 1, 2, ... MAX_PERIOD_DIVISOR (`fitted_period`); each costs the share of the
+    steps it does not fit, plus DIVISOR_COST per divisor above 1, and the cheapest is taken. Two consecutive
+    frames need not have arrived (steps of 2 and 3 periods give the period), and one step off the grid (a frame
+    stamped late) in more than 1 / DIVISOR_COST steps does not shorten the period. A stream that no candidate
+    fits but for MAX_MISFIT_SHARE of its steps (an irregular rate) takes the median of its steps below
+    SINGLE_STEP_RATIO times the shortest."""
+    ordered = np.sort(np.asarray(steps, dtype=np.float64))
+    candidates = [fitted_period(ordered, ordered[0] / divisor) for divisor in range(1, MAX_PERIOD_DIVISOR + 1)]
+    costs = [misfits / len(ordered) + DIVISOR_COST * d for d, (_, misfits) in enumerate(candidates)]
+    period, misfits = candidates[int(np.argmin(costs))]
+    if misfits > MAX_MISFIT_SHARE * len(ordered):
+        return float(np.median(ordered[ordered < SINGLE_STEP_RATIO * ordered[0]]))
+    return period
+
+
 class FrameLedger:
     """Distinct frame stamps (within the slop) seen on any frame topic, and the frames mapped. Frames of which
-    nothing arrived are the gaps in the sequence: steps of several frame periods. The period is the median of the
-    single-period steps, those below 1.5 times the shortest (robust to jitter and to losing most frames, as long
-    as two consecutive frames arrived once)."""
-
-    SINGLE_STEP_RATIO = 1.5
+    nothing arrived are the gaps in the sequence: steps of several frame periods (`frame_period` of the latest
+    PERIOD_WINDOW steps, so a counts() call of an hour-long stream costs what one of a few minutes does)."""
 
     def __init__(self, slop_ns: int):
         self.slop_ns = int(slop_ns)
@@ -96,8 +132,7 @@ class FrameLedger:
         missing = 0
         if len(self._stamps) >= 3:
             steps = np.diff(np.asarray(self._stamps, dtype=np.int64))
-            period = float(np.median(steps[steps < self.SINGLE_STEP_RATIO * steps.min()]))
-            missing = int(np.maximum(np.rint(steps / period) - 1, 0).sum())
+            missing = int(np.maximum(np.rint(steps / frame_period(steps[-PERIOD_WINDOW:])) - 1, 0).sum())
         return FrameCounts(len(self._stamps), self.mapped, missing)
 
 

@@ -26,6 +26,7 @@ from byenc_ros.live import (
     FrameLedger,
     LatestOnlyWorker,
     WarningThrottle,
+    frame_period,
     frame_problems,
     problem_kind,
 )
@@ -56,8 +57,10 @@ def test_throttle_holds_back_repeats_of_a_kind_and_counts_them():
 
 @pytest.mark.parametrize("lost", [{5, 6, 7, 20, 33},
                                   # most lost, and a quarter of the steps not single ones (the case of a 100x replay)
-                                  set(range(50)) - {0, 1, 4, 5, 9, 12, 16, 17, 21, 25, 30, 34, 39, 43, 49}],
-                         ids=["a few lost", "most lost"])
+                                  set(range(50)) - {0, 1, 4, 5, 9, 12, 16, 17, 21, 25, 30, 34, 39, 43, 49},
+                                  # no two consecutive frames arrived (steps of 2, 3 and 5 periods)
+                                  set(range(50)) - {0, 2, 5, 7, 10, 13, 15, 20, 23, 25, 28, 33, 35, 38, 43, 46, 49}],
+                         ids=["a few lost", "most lost", "no two consecutive"])
 def test_the_frame_ledger_counts_frames_seen_once_and_the_gaps_where_nothing_arrived(lost: set[int]):
     ledger = FrameLedger(slop_ns=20_000_000)
     period = 100_000_000
@@ -73,6 +76,18 @@ def test_the_frame_ledger_counts_frames_seen_once_and_the_gaps_where_nothing_arr
     mapped = sum(frame % 10 != 0 for frame in range(50) if frame not in lost)
     assert counts == FrameCounts(seen=seen, mapped=mapped, missing=len(lost)) and counts.expected == 50
     assert parse_frame_counts(json.dumps(frame_counts_payload(counts, 1_000_000_000))) == counts
+
+
+def test_the_frame_period_is_found_from_steps_of_several_periods_and_long_gaps():
+    period = 33_333_333  # 30 Hz, stamps jittered by up to 2 ms
+    jitter = np.random.default_rng(5).integers(-2_000_000, 2_000_000, 6)
+    steps = np.array([2, 3, 2, 5, 37, 121]) * period + jitter
+    assert frame_period(steps) == pytest.approx(period, rel=0.002)
+    assert frame_period(np.array([4, 6, 8]) * period) == pytest.approx(2 * period)  # only even steps: twice it
+    irregular = np.array([1.0, 1.1, 1.37, 1.81, 2.55]) * period  # no common period: the single steps' median
+    assert frame_period(irregular) == pytest.approx(1.1 * period)
+    late = np.array([*[1.0] * 30, 7.4]) * period  # one frame stamped late after a gap: a step off the grid
+    assert frame_period(late) == pytest.approx(period)  # fits half the period too, but not at the cost of a divisor
 
 
 def test_frame_problems_name_empty_masks_and_unusable_depth():
